@@ -1,0 +1,25 @@
+# The two commands the README documents: `make course` and `make test`.
+SHELL := /bin/bash
+PYTHON := .venv/bin/python
+# No model hub is needed anywhere in the course; set HF_HUB_OFFLINE=0 to use one.
+export HF_HUB_OFFLINE ?= 1
+export MUJOCO_GL ?= egl
+
+.PHONY: setup course test clean
+
+setup:
+	bash scripts/setup_env.sh
+
+# Execute every notebook top to bottom at workshop scale (override with COURSE_SCALE=full);
+# executed copies land in build/notebooks, the committed notebooks stay clean.
+course: setup
+	COURSE_SCALE=$${COURSE_SCALE:-workshop} $(PYTHON) -m jupyter nbconvert --to notebook --execute \
+		--ExecutePreprocessor.timeout=-1 --output-dir build/notebooks notebooks/*.ipynb
+
+# Library tests, then every notebook at smoke scale. Two torch threads: on a 2-core machine
+# more threads contend and slow training steps many times over.
+test: setup
+	COURSE_SCALE=smoke OMP_NUM_THREADS=2 $(PYTHON) -m pytest --nbmake --nbmake-timeout=600 tests notebooks
+
+clean:
+	rm -rf build workspace

@@ -1,0 +1,137 @@
+"""One place for every setting the notebooks read.
+
+A notebook never hard-codes a size. It asks ``load_config().sizes`` and gets the numbers for the
+current scale, so the *same cells* run in seconds under CI (``smoke``), in minutes on a laptop
+(``workshop``) or at the real sizes on a GPU (``full``). Settings come from environment variables so
+that ``COURSE_SCALE=smoke make test`` and a teacher's shell both control them without editing code.
+
+Environment variables
+---------------------
+``COURSE_SCALE``      ``smoke`` | ``workshop`` (default) | ``full``
+``COURSE_HARDWARE``   ``1`` to drive a real SO-100 instead of the simulator (default ``0``)
+``COURSE_ROBOT_PORT`` serial port of the follower arm on hardware, e.g. ``/dev/ttyACM0``
+``COURSE_WORKSPACE``  where datasets, checkpoints and logs go (default ``<repo>/workspace``)
+``COURSE_SEED``       base random seed (default ``0``)
+``HF_HUB_OFFLINE``    ``1`` (the course default) never contacts the Hugging Face Hub
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Literal, get_args
+
+Scale = Literal["smoke", "workshop", "full"]
+SCALES: tuple[str, ...] = get_args(Scale)
+
+
+@dataclass(frozen=True)
+class Sizes:
+    """The numbers that change with the scale. Code paths never do."""
+
+    image_height: int
+    """Camera frames rendered for previews and recordings."""
+    image_width: int
+    demo_seconds: float
+    """How long the arm moves in the set-up notebook's simulation preview."""
+    min_free_disk_gb: float
+    """Free space the doctor asks for: datasets with video and checkpoints grow with the scale."""
+
+
+SIZES: dict[str, Sizes] = {
+    "smoke": Sizes(image_height=96, image_width=128, demo_seconds=1.0, min_free_disk_gb=2),
+    "workshop": Sizes(image_height=240, image_width=320, demo_seconds=10.0, min_free_disk_gb=10),
+    "full": Sizes(image_height=480, image_width=640, demo_seconds=10.0, min_free_disk_gb=50),
+}
+
+
+def _repo_root() -> Path | None:
+    """The checkout this package lives in, when installed in editable mode (the course default)."""
+    candidate = Path(__file__).resolve().parent.parent
+    return candidate if (candidate / "pyproject.toml").is_file() else None
+
+
+def default_workspace() -> Path:
+    """``<repo>/workspace`` for a checkout (gitignored), else a folder in the home directory."""
+    root = _repo_root()
+    return root / "workspace" if root else Path.home() / "so100-course-workspace"
+
+
+def _env_flag(name: str, default: bool) -> bool:
+    value = os.environ.get(name)
+    if value is None or value == "":
+        return default
+    if value.lower() in {"1", "true", "yes", "on"}:
+        return True
+    if value.lower() in {"0", "false", "no", "off"}:
+        return False
+    raise ValueError(f"{name}={value!r} is not a yes/no value: use 1 or 0.")
+
+
+@dataclass(frozen=True)
+class CourseConfig:
+    """The settings of one course run; build it with :func:`load_config`."""
+
+    scale: Scale = "workshop"
+    hardware: bool = False
+    robot_port: str | None = None
+    workspace: Path = field(default_factory=default_workspace)
+    seed: int = 0
+    hub_offline: bool = False
+
+    def __post_init__(self) -> None:
+        if self.scale not in SCALES:
+            raise ValueError(
+                f"Unknown course scale {self.scale!r}. Choose one of {', '.join(SCALES)} "
+                f"(e.g. export COURSE_SCALE=smoke)."
+            )
+        if self.hardware and not self.robot_port:
+            raise ValueError(
+                "COURSE_HARDWARE=1 needs the follower arm's serial port: set COURSE_ROBOT_PORT "
+                "(find it with `lerobot-find-port`), or set COURSE_HARDWARE=0 to use the simulator."
+            )
+
+    @property
+    def sizes(self) -> Sizes:
+        return SIZES[self.scale]
+
+    @property
+    def datasets_dir(self) -> Path:
+        return self.workspace / "datasets"
+
+    @property
+    def checkpoints_dir(self) -> Path:
+        return self.workspace / "checkpoints"
+
+    @property
+    def logs_dir(self) -> Path:
+        return self.workspace / "logs"
+
+    def ensure_workspace(self) -> Path:
+        """Create the workspace folders; fail early, with the fix, if the disk refuses."""
+        try:
+            for folder in (self.datasets_dir, self.checkpoints_dir, self.logs_dir):
+                folder.mkdir(parents=True, exist_ok=True)
+            probe = self.workspace / ".write-test"
+            probe.write_text("ok")
+            probe.unlink()
+        except OSError as error:
+            raise RuntimeError(
+                f"The workspace {self.workspace} is not writable ({error.strerror}). "
+                f"Point COURSE_WORKSPACE at a folder you can write to, with a few GB free."
+            ) from error
+        return self.workspace
+
+
+def load_config() -> CourseConfig:
+    """Read the course settings from the environment (see the module docstring)."""
+    workspace = os.environ.get("COURSE_WORKSPACE")
+    return CourseConfig(
+        scale=os.environ.get("COURSE_SCALE", "workshop") or "workshop",  # type: ignore[arg-type]
+        hardware=_env_flag("COURSE_HARDWARE", False),
+        robot_port=os.environ.get("COURSE_ROBOT_PORT") or None,
+        workspace=Path(workspace).expanduser() if workspace else default_workspace(),
+        seed=int(os.environ.get("COURSE_SEED", "0")),
+        hub_offline=_env_flag("HF_HUB_OFFLINE", False),
+    )

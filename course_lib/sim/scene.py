@@ -1,0 +1,193 @@
+"""``SO100Sim``: the simulated SO-100 arm, table, bin and cubes, spoken to in LeRobot units."""
+
+from pathlib import Path
+
+import mujoco
+import numpy as np
+
+from course_lib.sim.rendering import RendererCache
+from course_lib.sim.units import MOTOR_NAMES, clip_to_limits, lerobot_to_sim, sim_to_lerobot
+
+MODEL_PATH = Path(__file__).with_name("so100.xml")
+
+CUBE_COLORS: tuple[str, ...] = ("red", "blue")
+CAMERAS: tuple[str, ...] = ("front", "wrist")
+CONTROL_DT = 1.0 / 30.0  # one LeRobot action per frame of a 30 fps dataset
+
+CUBE_HALF_SIZE = 0.0125
+# Cubes are placed where a top-down grasp can reach them: this far from the shoulder-pan axis,
+# within this range of directions (radians, 0 = straight ahead along +x).
+CUBE_RADIUS_RANGE = (0.09, 0.23)
+CUBE_AZIMUTH_RANGE = (np.deg2rad(-45.0), np.deg2rad(75.0))
+MIN_CUBE_SPACING = 0.07  # centre to centre, so the open jaws never straddle both cubes
+BIN_CLEARANCE = 0.095  # per axis, cube centre to bin centre: the open jaws must clear the walls
+
+# The pose the arm starts each episode in (LeRobot units): jaws 8 cm above the table, part open.
+HOME_POSE = np.array([0.0, -25.0, 15.0, 85.0, 0.0, 30.0])
+
+
+def task_for(color: str) -> str:
+    """The language instruction for picking the ``color`` cube."""
+    check_color(color)
+    return f"pick the {color} cube and place it in the bin"
+
+
+def check_color(color: str) -> None:
+    if color not in CUBE_COLORS:
+        raise ValueError(f"unknown cube color {color!r}; valid colors: {', '.join(CUBE_COLORS)}")
+
+
+class SO100Sim:
+    """Owns the MuJoCo model and state; every joint value in or out is in LeRobot units."""
+
+    control_dt: float = CONTROL_DT
+    render_fps: int = round(1.0 / CONTROL_DT)
+
+    def __init__(self) -> None:
+        self.model = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
+        self.data = mujoco.MjData(self.model)
+        self._renderers = RendererCache(self.model)
+        self._arm_qpos = np.array([self.model.joint(m).qposadr[0] for m in MOTOR_NAMES])
+        self._arm_dofs = np.array([self.model.joint(m).dofadr[0] for m in MOTOR_NAMES])
+        self._jaw_geoms = {self.model.geom(name).id for name in ("fixed_jaw", "moving_jaw")}
+        self._bin_floor = self.model.geom("bin_floor").id
+        self.physics_steps_per_control = round(CONTROL_DT / self.model.opt.timestep)
+        self.reset(seed=0)
+
+    # ----- episode set-up -------------------------------------------------------------------
+    def reset(
+        self,
+        seed: int | None = None,
+        cube_color: str = "red",
+        cube_xy: tuple[float, float] | None = None,
+    ) -> None:
+        """Put the arm at ``HOME_POSE`` and both cubes at random, separate, reachable spots.
+
+        ``cube_xy`` pins the ``cube_color`` cube's position (the other cube stays random).
+        """
+        check_color(cube_color)
+        rng = np.random.default_rng(seed)
+        mujoco.mj_resetData(self.model, self.data)
+        self._set_arm(HOME_POSE)
+        placed: list[np.ndarray] = []
+        if cube_xy is not None:
+            placed.append(np.asarray(cube_xy, dtype=float))
+            self._place_cube(cube_color, placed[0], rng.uniform(-np.pi / 4, np.pi / 4))
+        for color in CUBE_COLORS:
+            if cube_xy is not None and color == cube_color:
+                continue
+            xy = self._sample_cube_xy(rng, placed)
+            placed.append(xy)
+            self._place_cube(color, xy, rng.uniform(-np.pi / 4, np.pi / 4))
+        mujoco.mj_forward(self.model, self.data)
+
+    def _set_arm(self, pose_lerobot: np.ndarray) -> None:
+        q = lerobot_to_sim(pose_lerobot)
+        self.data.qpos[self._arm_qpos] = q
+        self.data.qvel[self._arm_dofs] = 0.0
+        self.data.ctrl[:] = q
+
+    def _sample_cube_xy(self, rng: np.random.Generator, placed: list[np.ndarray]) -> np.ndarray:
+        """Rejection-sample a point in the reachable annulus, away from the bin and other cubes."""
+        bin_xy = self.bin_center()[:2]
+        while True:
+            # sqrt makes the samples uniform over the annulus' area, not crowded near the base.
+            r_lo, r_hi = CUBE_RADIUS_RANGE
+            radius = np.sqrt(rng.uniform(r_lo**2, r_hi**2))
+            azimuth = rng.uniform(*CUBE_AZIMUTH_RANGE)
+            xy = radius * np.array([np.cos(azimuth), np.sin(azimuth)])
+            near_bin = np.all(np.abs(xy - bin_xy) < BIN_CLEARANCE)
+            near_cube = any(np.linalg.norm(xy - other) < MIN_CUBE_SPACING for other in placed)
+            if not near_bin and not near_cube:
+                return xy
+
+    def _place_cube(self, color: str, xy: np.ndarray, yaw: float) -> None:
+        adr = self.model.joint(f"{color}_cube_joint").qposadr[0]
+        self.data.qpos[adr : adr + 3] = (xy[0], xy[1], CUBE_HALF_SIZE)
+        self.data.qpos[adr + 3 : adr + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
+
+    # ----- control --------------------------------------------------------------------------
+    def joint_positions(self) -> np.ndarray:
+        """Measured joint positions in LeRobot units (degrees; gripper 0-100)."""
+        return sim_to_lerobot(self.data.qpos[self._arm_qpos])
+
+    def apply_action(self, action: np.ndarray) -> int:
+        """Set joint position targets (LeRobot units); return how many had to be clipped.
+
+        Out-of-range targets are clipped like the real arm's firmware limits would; NaN or a
+        wrong shape is a bug in the caller, so it raises instead of moving the arm somewhere odd.
+        """
+        action = np.asarray(action, dtype=np.float64)
+        if action.shape != (len(MOTOR_NAMES),):
+            raise ValueError(
+                f"action must have shape ({len(MOTOR_NAMES)},) for joints {list(MOTOR_NAMES)}, "
+                f"got shape {action.shape}"
+            )
+        if not np.all(np.isfinite(action)):
+            bad = [m for m, v in zip(MOTOR_NAMES, action) if not np.isfinite(v)]
+            raise ValueError(f"action contains NaN or inf for joints {bad}: {action.tolist()}")
+        clipped, n_clipped = clip_to_limits(action)
+        self.data.ctrl[:] = lerobot_to_sim(clipped)
+        return n_clipped
+
+    def step(self, n_physics_steps: int = 1) -> None:
+        """Advance the physics by ``n_physics_steps`` timesteps."""
+        mujoco.mj_step(self.model, self.data, nstep=n_physics_steps)
+
+    def advance(self, seconds: float) -> None:
+        """Advance the physics by (the nearest whole number of timesteps to) ``seconds``."""
+        self.step(max(1, round(seconds / self.model.opt.timestep)))
+
+    @property
+    def time(self) -> float:
+        return float(self.data.time)
+
+    # ----- observation ----------------------------------------------------------------------
+    def render(self, camera: str = "front", height: int = 480, width: int = 640) -> np.ndarray:
+        """Render ``camera`` as an ``(height, width, 3)`` uint8 image."""
+        if camera not in CAMERAS:
+            raise ValueError(f"unknown camera {camera!r}; valid cameras: {', '.join(CAMERAS)}")
+        return self._renderers.render(self.data, camera, height, width)
+
+    def cube_pose(self, color: str) -> np.ndarray:
+        """The ``color`` cube's pose: ``[x, y, z, qw, qx, qy, qz]`` in metres, world frame."""
+        check_color(color)
+        adr = self.model.joint(f"{color}_cube_joint").qposadr[0]
+        return self.data.qpos[adr : adr + 7].copy()
+
+    def grasp_position(self) -> np.ndarray:
+        """World position of the grasp point between the jaws."""
+        return self.data.site("grasp").xpos.copy()
+
+    def bin_center(self) -> np.ndarray:
+        """World position of the bin's centre, on the table top (the bin never moves)."""
+        return self.model.body("bin").pos.copy()
+
+    def bin_floor_height(self) -> float:
+        """Height of the bin's inside floor above the table."""
+        return float(self.bin_center()[2] + 2 * self.model.geom_size[self._bin_floor][2])
+
+    # ----- success --------------------------------------------------------------------------
+    def is_success(self, color: str) -> bool:
+        """True when the ``color`` cube rests inside the bin and the gripper has let go of it."""
+        return self._cube_in_bin(color) and not self.cube_touches_jaws(color)
+
+    def _cube_in_bin(self, color: str) -> bool:
+        position = self.cube_pose(color)[:3]
+        offset = position[:2] - self.bin_center()[:2]
+        inner_half = self.model.geom_size[self._bin_floor][0] - 0.005  # minus the wall thickness
+        inside = np.all(np.abs(offset) < inner_half)
+        resting_low = position[2] < self.bin_floor_height() + 1.6 * CUBE_HALF_SIZE
+        return bool(inside and resting_low)
+
+    def cube_touches_jaws(self, color: str) -> bool:
+        """Whether either jaw is in contact with the ``color`` cube (i.e. it may be held)."""
+        cube = self.model.geom(f"{color}_cube").id
+        for contact in self.data.contact[: self.data.ncon]:
+            pair = {contact.geom1, contact.geom2}
+            if cube in pair and pair & self._jaw_geoms:
+                return True
+        return False
+
+    def close(self) -> None:
+        self._renderers.close()

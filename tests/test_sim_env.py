@@ -1,0 +1,80 @@
+"""SO100PickPlaceEnv: the gymnasium interface LeRobot and the course notebooks use."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from course_lib.sim import ENV_ID, SO100PickPlaceEnv, register_env
+from course_lib.sim.scene import HOME_POSE
+
+SMALL = (96, 128)
+
+
+@pytest.fixture(scope="module")
+def env():
+    env = SO100PickPlaceEnv(cameras=("front", "wrist"), image_size=SMALL, privileged_state=True)
+    yield env
+    env.close()
+
+
+def test_observation_layout(env):
+    observation, info = env.reset(seed=0)
+    assert set(observation) == {"pixels", "agent_pos", "environment_state"}
+    for camera in ("front", "wrist"):
+        assert observation["pixels"][camera].shape == (*SMALL, 3)
+        assert observation["pixels"][camera].dtype == np.uint8
+    assert observation["agent_pos"].shape == (6,) and observation["agent_pos"].dtype == np.float32
+    assert observation["environment_state"].shape == (14,)
+    assert env.observation_space.contains(observation)
+    assert info == {"is_success": False, "clipped_actions": 0}
+    assert env.task == "pick the red cube and place it in the bin"
+    assert env.render().shape == (*SMALL, 3)
+
+
+def test_same_seed_gives_identical_observations(env):
+    def rollout(seed):
+        observations = [env.reset(seed=seed)[0]]
+        for _ in range(3):
+            observations.append(env.step(HOME_POSE.astype(np.float32) + 5.0)[0])
+        return observations
+
+    for a, b in zip(rollout(11), rollout(11)):
+        np.testing.assert_array_equal(a["agent_pos"], b["agent_pos"])
+        np.testing.assert_array_equal(a["environment_state"], b["environment_state"])
+        np.testing.assert_array_equal(a["pixels"]["front"], b["pixels"]["front"])
+    assert not np.array_equal(rollout(12)[0]["environment_state"], rollout(11)[0]["environment_state"])
+
+
+def test_clipped_actions_accumulate_over_the_episode(env):
+    env.reset(seed=0)
+    action = HOME_POSE.astype(np.float32)
+    action[1] = 1000.0
+    env.step(action)
+    _, reward, terminated, truncated, info = env.step(action)
+    assert info["clipped_actions"] == 2
+    assert (reward, terminated, truncated) == (0.0, False, False)
+    assert env.reset(seed=0)[1]["clipped_actions"] == 0
+
+
+def test_truncates_at_the_time_limit():
+    env = SO100PickPlaceEnv(image_size=SMALL, max_episode_steps=3)
+    env.reset(seed=0)
+    flags = [env.step(HOME_POSE)[2:4] for _ in range(3)]
+    assert flags == [(False, False), (False, False), (False, True)]
+    env.close()
+
+
+def test_unknown_color_or_camera_raise():
+    with pytest.raises(ValueError, match="red, blue"):
+        SO100PickPlaceEnv(cube_color="green")
+    with pytest.raises(ValueError, match="front, wrist"):
+        SO100PickPlaceEnv(cameras=("side",))
+
+
+def test_registered_with_gymnasium():
+    register_env()  # a second registration is harmless
+    env = gym.make(ENV_ID, cube_color="blue", image_size=SMALL)
+    observation, _ = env.reset(seed=0)
+    assert observation["pixels"]["front"].shape == (*SMALL, 3)
+    assert env.unwrapped.task == "pick the blue cube and place it in the bin"
+    env.close()
