@@ -10,7 +10,7 @@ dependencies:
   - ffmpeg
   - pip
   - pip:
-      - lerobot[dataset,training,feetech,smolvla,peft,async,diffusion]==0.6.1
+      - lerobot[dataset,training,feetech,smolvla,peft,async,diffusion,viz]==0.6.1
       - torch==2.11.0
       - torchvision==0.26.0
       - transformers==5.5.4
@@ -18,6 +18,7 @@ dependencies:
       - accelerate==1.16.0
       - bitsandbytes==0.50.2
       - mujoco==4.0.1
+      - lerobot-doctor==0.2.0
       - gymnasium==1.4.0
       - numpy==2.2.6
       - matplotlib==3.11.2

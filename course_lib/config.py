@@ -9,7 +9,8 @@ Environment variables
 ---------------------
 ``COURSE_SCALE``      ``smoke`` | ``workshop`` (default) | ``full``
 ``COURSE_HARDWARE``   ``1`` to drive a real SO-100 instead of the simulator (default ``0``)
-``COURSE_ROBOT_PORT`` serial port of the follower arm on hardware, e.g. ``/dev/ttyACM0``
+``COURSE_ROBOT_PORT`` serial port of the follower arm on hardware, e.g. ``/dev/ttyACM1``
+``COURSE_LEADER_PORT`` serial port of the leader arm you move by hand, e.g. ``/dev/ttyACM0``
 ``COURSE_WORKSPACE``  where datasets, checkpoints and logs go (default ``<repo>/workspace``)
 ``COURSE_SEED``       base random seed (default ``0``)
 ``HF_HUB_OFFLINE``    ``1`` (the course default) never contacts the Hugging Face Hub
@@ -31,18 +32,32 @@ class Sizes:
     """The numbers that change with the scale. Code paths never do."""
 
     image_height: int
-    """Camera frames rendered for previews and recordings."""
+    """Camera frames rendered for the set-up notebook's previews."""
     image_width: int
     demo_seconds: float
     """How long the arm moves in the set-up notebook's simulation preview."""
     min_free_disk_gb: float
     """Free space the doctor asks for: datasets with video and checkpoints grow with the scale."""
+    record_episodes: int
+    """Demonstrations in the course dataset (fast recorder), half per cube colour."""
+    record_height: int
+    """Camera resolution of the course dataset: small on CPU, where training cost grows with pixels."""
+    record_width: int
+    lerobot_record_episodes: int
+    """Episodes recorded through ``lerobot-record``, which runs in real time."""
+    lerobot_record_episode_s: float
 
 
 SIZES: dict[str, Sizes] = {
-    "smoke": Sizes(image_height=96, image_width=128, demo_seconds=1.0, min_free_disk_gb=2),
-    "workshop": Sizes(image_height=240, image_width=320, demo_seconds=10.0, min_free_disk_gb=10),
-    "full": Sizes(image_height=480, image_width=640, demo_seconds=10.0, min_free_disk_gb=50),
+    "smoke": Sizes(image_height=96, image_width=128, demo_seconds=1.0, min_free_disk_gb=2,
+                   record_episodes=4, record_height=96, record_width=128,
+                   lerobot_record_episodes=1, lerobot_record_episode_s=2.0),
+    "workshop": Sizes(image_height=240, image_width=320, demo_seconds=10.0, min_free_disk_gb=10,
+                      record_episodes=50, record_height=96, record_width=128,
+                      lerobot_record_episodes=2, lerobot_record_episode_s=10.0),
+    "full": Sizes(image_height=480, image_width=640, demo_seconds=10.0, min_free_disk_gb=50,
+                  record_episodes=50, record_height=480, record_width=640,
+                  lerobot_record_episodes=2, lerobot_record_episode_s=10.0),
 }
 
 
@@ -76,6 +91,7 @@ class CourseConfig:
     scale: Scale = "workshop"
     hardware: bool = False
     robot_port: str | None = None
+    leader_port: str | None = None
     workspace: Path = field(default_factory=default_workspace)
     seed: int = 0
     hub_offline: bool = False
@@ -131,6 +147,7 @@ def load_config() -> CourseConfig:
         scale=os.environ.get("COURSE_SCALE", "workshop") or "workshop",  # type: ignore[arg-type]
         hardware=_env_flag("COURSE_HARDWARE", False),
         robot_port=os.environ.get("COURSE_ROBOT_PORT") or None,
+        leader_port=os.environ.get("COURSE_LEADER_PORT") or None,
         workspace=Path(workspace).expanduser() if workspace else default_workspace(),
         seed=int(os.environ.get("COURSE_SEED", "0")),
         hub_offline=_env_flag("HF_HUB_OFFLINE", False),

@@ -36,3 +36,39 @@ def check_pan_angle(measured_pan_deg: float | None, commanded_deg: float = 45.0)
         return _report(None, "", hint)
     error = abs(float(measured_pan_deg) - commanded_deg)
     return _report(error < 2.0, f"the shoulder is at {float(measured_pan_deg):.1f}° (within 2° of the target)", hint)
+
+
+def check_resumed_recording(report, previous_total: int) -> bool:
+    """02_record, exercise 1: two more episodes appended to the course dataset."""
+    hint = "config = course_record_config(config); config.num_episodes = 2; config.resume = True; record_demonstrations(config)"
+    if report is None:
+        return _report(None, "", hint)
+    ok = report.kept == 2 and report.total_episodes == previous_total + 2
+    return _report(ok, f"the dataset grew from {previous_total} to {report.total_episodes} episodes", hint)
+
+
+def check_spoiler_effects(answer: dict | None) -> bool:
+    """02_record, exercise 2: which spoiler causes which failure."""
+    hint = "a cube moved after the expert planned is never reached; a gripper opened in mid-air lets the cube fall"
+    if answer is None:
+        return _report(None, "", hint)
+    ok = answer == {"nudged_cube": "missed_grasp", "dropped_cube": "dropped_cube"}
+    return _report(ok, "a nudged cube is a missed grasp; an early release is a drop", hint)
+
+
+def check_longest_episode(answer: int | None, lengths: np.ndarray) -> bool:
+    """03_inspect, exercise 1: the index of the longest episode."""
+    hint = "episode_lengths(dataset) gives one length per episode; np.argmax finds the largest"
+    if answer is None:
+        return _report(None, "", hint)
+    ok = lengths[int(answer)] == lengths.max()
+    return _report(ok, f"episode {answer} has {lengths.max()} frames, the most", hint)
+
+
+def check_spoiled_tracking(tracking_ok: bool | None) -> bool:
+    """03_inspect, exercise 2: the tracking check must fail on spoiled actions."""
+    hint = ("spoiled = dict(first); spoiled['action'] = first['action'].copy(); spoiled['action'][:, 2] += 30; "
+            "then call check_tracking on it")
+    if tracking_ok is None:
+        return _report(None, "", hint)
+    return _report(not tracking_ok, "the check caught the shifted elbow column", hint)

@@ -11,6 +11,7 @@ import sys
 
 STAGES = {
     "sim": "course_lib.bench.sim",
+    "record": "course_lib.bench.record",
 }
 
 

@@ -106,6 +106,13 @@ class SO100Sim:
         self.data.qpos[adr : adr + 3] = (xy[0], xy[1], CUBE_HALF_SIZE)
         self.data.qpos[adr + 3 : adr + 7] = (np.cos(yaw / 2), 0.0, 0.0, np.sin(yaw / 2))
 
+    def nudge_cube(self, color: str, offset_xy: np.ndarray) -> None:
+        """Slide a resting cube across the table, as a bumped table would (used to spoil demos)."""
+        check_color(color)
+        adr = self.model.joint(f"{color}_cube_joint").qposadr[0]
+        self.data.qpos[adr : adr + 2] += np.asarray(offset_xy, dtype=float)
+        mujoco.mj_forward(self.model, self.data)
+
     # ----- control --------------------------------------------------------------------------
     def joint_positions(self) -> np.ndarray:
         """Measured joint positions in LeRobot units (degrees; gripper 0-100)."""

@@ -1,0 +1,430 @@
+"""Inspect, validate and split a recorded LeRobot v3 dataset before training on it.
+
+A policy can only be as good as its demonstrations, and a broken episode (a frozen camera, a NaN
+from a servo read error, an action column shifted by one joint) silently poisons training. This
+module gives the inspect notebook four tools, all working on a dataset on local disk:
+
+* :func:`load_local_dataset` and :func:`summarize` — what was recorded;
+* :func:`episode_frames` — the arrays of one episode, read from the parquet columns (videos are
+  only decoded when you ask for camera frames);
+* :func:`normalization_stats` — the statistics training and deployment must share;
+* :func:`validate_episodes` and :func:`split_episodes` — checks per episode, then a
+  train/validation split by episode, stratified by task.
+
+Arrays follow LeRobot's conventions: ``observation.state`` and ``action`` are ``(frames, 6)``
+float32 in the SO-100 units (body joints in degrees, gripper 0–100); camera frames are returned
+as ``(frames, height, width, 3)`` uint8, the layout the cameras record.
+"""
+
+from __future__ import annotations
+
+import json
+from collections import Counter
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+from lerobot.datasets import LeRobotDataset
+from lerobot.datasets.compute_stats import get_feature_stats
+from lerobot.datasets.video_utils import decode_video_frames, get_safe_default_video_backend
+
+STATE = "observation.state"
+ACTION = "action"
+CAMERA_PREFIX = "observation.images."
+STAT_NAMES = ("mean", "std", "min", "max", "q01", "q99")
+STATS_FILENAME = "course_stats.json"
+SPLIT_FILENAME = "course_split.json"
+
+RECORD_AGAIN_HINT = (
+    "Record it again with notebook 02 (or `lerobot-record`), or, if a recording was interrupted, "
+    "continue it with `lerobot-record ... --resume=true` so that the dataset gets finalized."
+)
+
+
+# ── Loading and summary ─────────────────────────────────────────────────────────────────────
+
+
+def _missing_parts(root: Path) -> list[str]:
+    """The files a finalized v3 dataset always has and that are absent under ``root``."""
+    required = ["meta/info.json", "meta/tasks.parquet", "meta/episodes", "data"]
+    return [part for part in required if not (root / part).exists()]
+
+
+def load_local_dataset(root: Path, repo_id: str | None = None) -> LeRobotDataset:
+    """Open a dataset from disk only, with an error that says what is wrong.
+
+    ``LeRobotDataset`` falls back to the Hugging Face Hub when local files are missing, which
+    offline turns a typo in a path into a confusing download error (and creates the empty folder).
+    We check the folder first and name the missing piece instead.
+    """
+    root = Path(root)
+    if not root.is_dir():
+        raise FileNotFoundError(f"No dataset folder at {root}. {RECORD_AGAIN_HINT}")
+    missing = _missing_parts(root)
+    if missing:
+        raise FileNotFoundError(
+            f"{root} is not a finalized LeRobot v3 dataset: missing {', '.join(missing)}. "
+            f"{RECORD_AGAIN_HINT}"
+        )
+    version = json.loads((root / "meta/info.json").read_text()).get("codebase_version", "?")
+    if not str(version).startswith("v3"):
+        raise ValueError(
+            f"{root} is a LeRobot {version} dataset; this course reads v3.0. Convert it with "
+            "`python -m lerobot.scripts.convert_dataset_v21_to_v30` or record it again."
+        )
+    return LeRobotDataset(repo_id or f"local/{root.name}", root=root)
+
+
+def camera_names(dataset: LeRobotDataset) -> list[str]:
+    """Camera names without the feature prefix: ``["front", "wrist"]``."""
+    return [key.removeprefix(CAMERA_PREFIX) for key in dataset.meta.camera_keys]
+
+
+def episode_tasks(dataset: LeRobotDataset) -> dict[int, str]:
+    """The task of each episode (the first one, should an episode carry several)."""
+    episodes = dataset.meta.episodes
+    if episodes is None:  # a dataset created but never given an episode
+        return {}
+    return {int(index): tasks[0] for index, tasks in zip(episodes["episode_index"], episodes["tasks"])}
+
+
+def episode_lengths(dataset: LeRobotDataset) -> np.ndarray:
+    """Number of frames of each episode, in episode order, from the episode metadata."""
+    return np.asarray(dataset.meta.episodes["length"], dtype=np.int64)
+
+
+def summarize(dataset: LeRobotDataset) -> dict:
+    """The numbers worth checking after a recording session, as a plain dictionary."""
+    lengths = episode_lengths(dataset)
+    features = {
+        name: {"dtype": spec["dtype"], "shape": tuple(spec["shape"]), "names": spec.get("names")}
+        for name, spec in dataset.features.items()
+    }
+    return {
+        "root": str(dataset.root),
+        "episodes": dataset.meta.total_episodes,
+        "frames": dataset.meta.total_frames,
+        "fps": dataset.fps,
+        "seconds": float(lengths.sum() / dataset.fps),
+        "episode_length_frames": {"min": int(lengths.min()), "max": int(lengths.max())},
+        "features": features,
+        "cameras": camera_names(dataset),
+        "episodes_per_task": dict(Counter(episode_tasks(dataset).values())),
+    }
+
+
+def print_summary(dataset: LeRobotDataset) -> None:
+    """Print :func:`summarize` as a short report for a notebook cell."""
+    summary = summarize(dataset)
+    lengths = summary["episode_length_frames"]
+    print(f"Dataset {summary['root']}")
+    print(
+        f"  {summary['episodes']} episodes, {summary['frames']} frames at {summary['fps']} fps "
+        f"({summary['seconds']:.1f} s); episodes of {lengths['min']}–{lengths['max']} frames"
+    )
+    print("  Features:")
+    for name, spec in summary["features"].items():
+        print(f"    {name:<28} {spec['dtype']:<8} {spec['shape']}")
+    print("  Tasks:")
+    for task, count in summary["episodes_per_task"].items():
+        print(f"    {count:>4} episodes  {task!r}")
+
+
+# ── One episode's arrays ────────────────────────────────────────────────────────────────────
+
+
+def _frame_range(dataset: LeRobotDataset, episode_index: int) -> range:
+    episode = dataset.meta.episodes[episode_index]
+    return range(episode["dataset_from_index"], episode["dataset_to_index"])
+
+
+def decode_camera(
+    dataset: LeRobotDataset, episode_index: int, camera: str, timestamps: np.ndarray
+) -> np.ndarray:
+    """Decode the frames of one camera at the given episode timestamps, as ``(N, H, W, 3)`` uint8.
+
+    In v3 many episodes share one video file, so the episode's own start time in that file is
+    added to the timestamps before decoding.
+    """
+    key = CAMERA_PREFIX + camera
+    start = dataset.meta.episodes[episode_index][f"videos/{key}/from_timestamp"]
+    video = dataset.root / dataset.meta.get_video_file_path(episode_index, key)
+    frames = decode_video_frames(
+        video,
+        [start + float(t) for t in timestamps],
+        dataset.tolerance_s,
+        get_safe_default_video_backend(),
+        return_uint8=True,
+    )
+    return frames.permute(0, 2, 3, 1).numpy()
+
+
+def episode_frames(
+    dataset: LeRobotDataset, episode_index: int, cameras: tuple[str, ...] = ()
+) -> dict:
+    """State, action, timestamps and task indices of one episode as numpy arrays.
+
+    The numbers come straight from the parquet columns, which is a thousand times cheaper than
+    indexing the dataset frame by frame (each ``dataset[i]`` decodes video). Pass camera names,
+    e.g. ``cameras=("front",)``, to also get ``frames["images"]["front"]``.
+    """
+    rows = dataset.hf_dataset.select(_frame_range(dataset, episode_index)).with_format("numpy")[:]
+    frames = {
+        "state": rows[STATE],
+        "action": rows[ACTION],
+        "timestamp": rows["timestamp"],
+        "task_index": rows["task_index"],
+    }
+    if cameras:
+        frames["images"] = {
+            camera: decode_camera(dataset, episode_index, camera, frames["timestamp"])
+            for camera in cameras
+        }
+    return frames
+
+
+# ── Normalization statistics ────────────────────────────────────────────────────────────────
+
+
+def _recompute_stats(dataset: LeRobotDataset, key: str) -> dict[str, np.ndarray]:
+    """Statistics of one column over every frame, with the function LeRobot's recorder uses."""
+    column = dataset.hf_dataset.with_format("numpy")[key][:]
+    return get_feature_stats(np.asarray(column), axis=0, keepdims=False)
+
+
+def normalization_stats(dataset: LeRobotDataset) -> dict[str, dict[str, np.ndarray]]:
+    """mean/std/min/max/q01/q99 of the state and the action, one value per joint.
+
+    The recorder already stores these in ``meta/stats.json`` (``dataset.meta.stats``), and LeRobot's
+    own policies normalize with exactly those numbers, so we reuse them and only recompute when a
+    dataset lacks them. The stored q01/q99 are per-episode percentiles averaged by LeRobot, close
+    to (not exactly) the percentiles of all frames. Keep the result with the model: deployment
+    must undo the same scaling.
+    """
+    stored = dataset.meta.stats or {}
+    stats = {}
+    for key in (STATE, ACTION):
+        source = stored[key] if key in stored else _recompute_stats(dataset, key)
+        stats[key] = {name: np.asarray(source[name], dtype=np.float64) for name in STAT_NAMES}
+    return stats
+
+
+def stats_path(dataset: LeRobotDataset) -> Path:
+    """Where the course keeps the statistics: next to the dataset it describes."""
+    return Path(dataset.root) / STATS_FILENAME
+
+
+def save_stats(stats: dict[str, dict[str, np.ndarray]], path: Path) -> None:
+    """Write statistics as readable JSON (lists of floats per joint)."""
+    serializable = {key: {name: np.asarray(value).tolist() for name, value in group.items()}
+                    for key, group in stats.items()}
+    Path(path).write_text(json.dumps(serializable, indent=2))
+
+
+def load_stats(path: Path) -> dict[str, dict[str, np.ndarray]]:
+    """Read statistics written by :func:`save_stats` back into numpy arrays."""
+    raw = json.loads(Path(path).read_text())
+    return {key: {name: np.asarray(value) for name, value in group.items()} for key, group in raw.items()}
+
+
+# ── Validation ──────────────────────────────────────────────────────────────────────────────
+
+
+@dataclass(frozen=True)
+class ValidationConfig:
+    """Thresholds of :func:`validate_episodes`; the defaults suit SO-100 pick-and-place demos."""
+
+    min_seconds: float = 1.0
+    max_seconds: float = 60.0
+    max_lag_frames: int = 5
+    """The arm reaches a position target a few frames after it was sent; we search this many."""
+    tracking_tolerance_deg: float = 5.0
+    """Largest accepted median gap between a target and the position reached."""
+    untracked_joints: tuple[str, ...] = ("gripper.pos",)
+    """A gripper closed on a cube never reaches its target, so it is left out of the tracking check."""
+
+
+@dataclass
+class EpisodeCheck:
+    """Outcome of every check on one episode: ``results[check] = (passed, detail)``."""
+
+    episode_index: int
+    results: dict[str, tuple[bool, str]] = field(default_factory=dict)
+
+    @property
+    def ok(self) -> bool:
+        return all(passed for passed, _ in self.results.values())
+
+    def failed(self) -> list[str]:
+        return [name for name, (passed, _) in self.results.items() if not passed]
+
+
+@dataclass
+class ValidationReport:
+    """Checks of the sampled episodes; ``print(report)`` shows a pass/fail table."""
+
+    episodes: list[EpisodeCheck]
+
+    @property
+    def ok(self) -> bool:
+        return all(episode.ok for episode in self.episodes)
+
+    def failed_episodes(self) -> dict[int, list[str]]:
+        return {episode.episode_index: episode.failed() for episode in self.episodes if not episode.ok}
+
+    def __str__(self) -> str:
+        checks = list(self.episodes[0].results) if self.episodes else []
+        lines = ["episode  " + "  ".join(f"{name:<12}" for name in checks)]
+        for episode in self.episodes:
+            marks = ("pass" if passed else "FAIL" for passed, _ in episode.results.values())
+            lines.append(f"{episode.episode_index:>7}  " + "  ".join(f"{mark:<12}" for mark in marks))
+        for episode in self.episodes:
+            for name in episode.failed():
+                lines.append(f"episode {episode.episode_index}: {name}: {episode.results[name][1]}")
+        lines.append("all checks passed" if self.ok else f"{len(self.failed_episodes())} episode(s) failed")
+        return "\n".join(lines)
+
+
+def check_images(dataset: LeRobotDataset, episode_index: int, timestamps: np.ndarray) -> tuple[bool, str]:
+    """Decode the first and last frame of each camera and compare with the declared shape."""
+    wrong = []
+    for camera in camera_names(dataset):
+        expected = tuple(dataset.features[CAMERA_PREFIX + camera]["shape"])
+        decoded = decode_camera(dataset, episode_index, camera, timestamps[[0, -1]])
+        if decoded.shape[1:] != expected:
+            wrong.append(f"{camera} {decoded.shape[1:]} != {expected}")
+    return not wrong, "; ".join(wrong) or "shapes match the features"
+
+
+def check_finite(frames: dict) -> tuple[bool, str]:
+    bad = {key: int((~np.isfinite(frames[key])).sum()) for key in ("state", "action")}
+    bad = {key: count for key, count in bad.items() if count}
+    return not bad, ", ".join(f"{count} NaN/inf in {key}" for key, count in bad.items()) or "all finite"
+
+
+def tracking_error(state: np.ndarray, action: np.ndarray, lag: int) -> np.ndarray:
+    """Median of |action[t] − state[t + lag]| for each joint; NaNs are left to the finite check."""
+    return np.nanmedian(np.abs(action[: len(action) - lag] - state[lag:]), axis=0)
+
+
+def check_tracking(
+    frames: dict, joint_names: list[str], config: ValidationConfig
+) -> tuple[bool, str]:
+    """Actions are position targets, so the state should reach them a few frames later.
+
+    A large gap at every lag means the action column does not belong to this state column
+    (swapped joints, another episode's actions, units in ticks instead of degrees).
+    """
+    tracked = [i for i, name in enumerate(joint_names) if name not in config.untracked_joints]
+    state, action = frames["state"][:, tracked], frames["action"][:, tracked]
+    lags = range(1, min(config.max_lag_frames, len(state) - 1) + 1)
+    worst_by_lag = {lag: float(np.max(tracking_error(state, action, lag))) for lag in lags}
+    if not worst_by_lag:
+        return False, "episode too short to compare actions with later states"
+    lag = min(worst_by_lag, key=worst_by_lag.get)
+    error = worst_by_lag[lag]
+    detail = f"worst joint median error {error:.2f} deg at lag {lag} (tolerance {config.tracking_tolerance_deg})"
+    return error < config.tracking_tolerance_deg, detail
+
+
+def check_length(n_frames: int, fps: int, config: ValidationConfig) -> tuple[bool, str]:
+    seconds = n_frames / fps
+    passed = config.min_seconds <= seconds <= config.max_seconds
+    return passed, f"{seconds:.1f} s (allowed {config.min_seconds}–{config.max_seconds} s)"
+
+
+def check_task(dataset: LeRobotDataset, task_indices: np.ndarray) -> tuple[bool, str]:
+    task_by_index = {int(index): task for task, index in dataset.meta.tasks["task_index"].items()}
+    tasks = {task_by_index.get(int(index), "") for index in np.unique(task_indices)}
+    if any(not task.strip() for task in tasks):
+        return False, "a frame has no task string"
+    return True, " | ".join(sorted(tasks))
+
+
+def check_episode(dataset: LeRobotDataset, episode_index: int, config: ValidationConfig) -> EpisodeCheck:
+    """Run every check on one episode."""
+    frames = episode_frames(dataset, episode_index)
+    joint_names = dataset.features[ACTION]["names"]
+    check = EpisodeCheck(episode_index)
+    check.results["images"] = check_images(dataset, episode_index, frames["timestamp"])
+    check.results["finite"] = check_finite(frames)
+    check.results["tracking"] = check_tracking(frames, joint_names, config)
+    check.results["length"] = check_length(len(frames["state"]), dataset.fps, config)
+    check.results["task"] = check_task(dataset, frames["task_index"])
+    return check
+
+
+def validate_episodes(
+    dataset: LeRobotDataset, n: int = 10, seed: int = 0, config: ValidationConfig | None = None
+) -> ValidationReport:
+    """Check ``n`` randomly chosen episodes (all of them when the dataset has fewer).
+
+    A sample keeps the check fast on large datasets while still catching systematic problems
+    (a wrong camera resolution, a miscalibrated joint) that affect every episode.
+    """
+    config = config or ValidationConfig()
+    total = dataset.meta.total_episodes
+    chosen = np.random.default_rng(seed).choice(total, size=min(n, total), replace=False)
+    return ValidationReport([check_episode(dataset, int(index), config) for index in sorted(chosen)])
+
+
+# ── Train/validation split ──────────────────────────────────────────────────────────────────
+
+
+@dataclass(frozen=True)
+class Split:
+    """Episode indices for training and validation; frames of one episode never cross over."""
+
+    train: list[int]
+    val: list[int]
+    val_fraction: float
+    seed: int
+
+
+def _validation_count(n_episodes: int, val_fraction: float) -> int:
+    """About ``val_fraction`` of a task's episodes, at least one, never all of them."""
+    return min(max(1, round(n_episodes * val_fraction)), n_episodes - 1)
+
+
+def split_episodes(dataset: LeRobotDataset, val_fraction: float = 0.1, seed: int = 0) -> Split:
+    """Split by episode and per task, so every task is seen in both training and validation.
+
+    Splitting frames at random would put near-identical neighbouring frames on both sides and
+    make the validation loss meaningless; splitting episodes without looking at tasks can leave
+    a task out of validation entirely.
+    """
+    if not 0 < val_fraction < 1:
+        raise ValueError(f"val_fraction must be between 0 and 1, got {val_fraction}.")
+    by_task: dict[str, list[int]] = {}
+    for episode, task in episode_tasks(dataset).items():
+        by_task.setdefault(task, []).append(episode)
+    if not by_task:
+        raise ValueError(f"{dataset.root} has no episodes to split. {RECORD_AGAIN_HINT}")
+    too_small = {task: episodes for task, episodes in by_task.items() if len(episodes) < 2}
+    if too_small:
+        names = ", ".join(f"{task!r} ({len(episodes)} episode)" for task, episodes in too_small.items())
+        raise ValueError(
+            f"Cannot put every task in both splits: {names}. Record at least 2 episodes per task "
+            "(about 10 gives a useful validation set)."
+        )
+    rng = np.random.default_rng(seed)
+    train, val = [], []
+    for task in sorted(by_task):
+        shuffled = rng.permutation(by_task[task]).tolist()
+        n_val = _validation_count(len(shuffled), val_fraction)
+        val += shuffled[:n_val]
+        train += shuffled[n_val:]
+    return Split(train=sorted(train), val=sorted(val), val_fraction=val_fraction, seed=seed)
+
+
+def split_path(dataset: LeRobotDataset) -> Path:
+    """Where the course keeps the split: next to the dataset, so training finds the same one."""
+    return Path(dataset.root) / SPLIT_FILENAME
+
+
+def save_split(split: Split, path: Path) -> None:
+    Path(path).write_text(json.dumps(asdict(split), indent=2))
+
+
+def load_split(path: Path) -> Split:
+    return Split(**json.loads(Path(path).read_text()))

@@ -1,0 +1,404 @@
+"""Record demonstrations of the simulated SO-100 into a LeRobotDataset v3.
+
+Two ways, both taught in ``02_record``:
+
+(a) LeRobot's own ``lerobot-record`` with the simulator plugins (:func:`lerobot_record_command`):
+    exactly the hardware workflow, paced by the wall clock at the dataset's fps.
+(b) :func:`record_demonstrations`, the *fast* recorder: the same robot class, the same dataset
+    features and frames, but not paced, so the simulator runs as fast as the CPU allows. It also
+    does what a careful person does at a real arm: it checks each episode and throws away the
+    failures (re-recording with a fresh scene), and it saves after every episode so that an
+    interruption costs at most the episode in progress.
+
+A small rate of the expert's episodes is deliberately spoiled (the cube is nudged after the
+expert has planned its grasp, or the gripper opens in mid-air), so the failure filter has real
+work to do, as it would with human demonstrations.
+"""
+
+from __future__ import annotations
+
+import errno
+import json
+import os
+import shutil
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+from lerobot.datasets import LeRobotDataset
+from lerobot.utils.constants import ACTION, OBS_STR
+from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_features
+from lerobot.utils.utils import SuppressProgressBars
+from tqdm.auto import tqdm
+
+from course_lib.config import CourseConfig
+from course_lib.robots import SimCameraConfig, SO100SimRobot, SO100SimRobotConfig
+from course_lib.sim import CUBE_COLORS, ScriptedExpert, task_for
+from course_lib.sim.scene import CUBE_HALF_SIZE
+from course_lib.sim.units import GRIPPER_INDEX
+
+# The AV1 encoder prints its whole configuration for every video unless told to log errors only.
+os.environ.setdefault("SVT_LOG", "1")
+
+ENVIRONMENT_STATE = f"{OBS_STR}.environment_state"
+CUBE_POSE_NAMES = ("x", "y", "z", "qw", "qx", "qy", "qz")
+LIFTED_HEIGHT = 3 * CUBE_HALF_SIZE  # a cube whose centre rose this high was picked up
+DROP_HEIGHT = 0.05  # a spoiled episode lets go here: just after the lift, far from the bin
+PERTURBATIONS = ("nudged_cube", "dropped_cube")
+
+
+@dataclass
+class RecordConfig:
+    """What to record and where. ``resume=True`` appends to an existing dataset."""
+
+    root: Path
+    num_episodes: int
+    repo_id: str = "local/so100_sim_pick_place"
+    colors: tuple[str, ...] = CUBE_COLORS
+    cameras: tuple[str, ...] = ("front", "wrist")
+    image_height: int = 480
+    image_width: int = 640
+    fps: int = 30
+    seed: int = 0
+    perturbation_rate: float = 0.1
+    """Fraction of attempts the recorder spoils on purpose, so the failure filter is exercised."""
+    settle_s: float = 0.5
+    """Frames recorded after the expert's plan ends, so the episode shows the arm at rest."""
+    privileged_state: bool = False
+    """Also store both cubes' poses as ``observation.environment_state`` (for teaching baselines)."""
+    resume: bool = False
+
+    def __post_init__(self) -> None:
+        self.root = Path(self.root)
+        unknown = [c for c in self.colors if c not in CUBE_COLORS]
+        if unknown:
+            raise ValueError(f"unknown cube colours {unknown}; valid colours: {', '.join(CUBE_COLORS)}")
+        if not 0.0 <= self.perturbation_rate < 1.0:
+            raise ValueError(f"perturbation_rate must be in [0, 1), got {self.perturbation_rate}")
+
+
+@dataclass
+class RecordReport:
+    """What a recording session did: kept and discarded episodes, and how fast it ran."""
+
+    kept: int = 0
+    discarded: dict[str, int] = field(default_factory=dict)
+    perturbed: int = 0
+    frames: int = 0
+    wall_s: float = 0.0
+    total_episodes: int = 0
+    fps: int = 30
+
+    @property
+    def attempts(self) -> int:
+        return self.kept + sum(self.discarded.values())
+
+    @property
+    def realtime_factor(self) -> float:
+        """Seconds of robot time recorded per second of wall time (kept episodes only)."""
+        return self.frames / self.fps / self.wall_s if self.wall_s else 0.0
+
+    def __str__(self) -> str:
+        reasons = ", ".join(f"{n} {reason.replace('_', ' ')}" for reason, n in self.discarded.items()) or "none"
+        return (f"kept {self.kept} of {self.attempts} attempts (discarded: {reasons}; {self.perturbed} spoiled on "
+                f"purpose); dataset now has {self.total_episodes} episodes; {self.frames} frames in "
+                f"{self.wall_s:.1f} s wall = {self.realtime_factor:.1f}x real time")
+
+
+def make_robot(config: RecordConfig) -> SO100SimRobot:
+    cameras = {name: SimCameraConfig(width=config.image_width, height=config.image_height, fps=config.fps)
+               for name in config.cameras}
+    return SO100SimRobot(SO100SimRobotConfig(cameras=cameras, fps=config.fps, seed=config.seed))
+
+
+def dataset_features(robot: SO100SimRobot, privileged_state: bool) -> dict[str, dict]:
+    """The features ``lerobot-record`` would create for this robot, plus the optional cube poses."""
+    features = {
+        **hw_to_dataset_features(robot.action_features, ACTION),
+        **hw_to_dataset_features(robot.observation_features, OBS_STR),
+    }
+    if privileged_state:
+        names = [f"{color}_cube.{axis}" for color in CUBE_COLORS for axis in CUBE_POSE_NAMES]
+        features[ENVIRONMENT_STATE] = {"dtype": "float32", "shape": (len(names),), "names": names}
+    return features
+
+
+def open_dataset(config: RecordConfig, features: dict[str, dict]) -> LeRobotDataset:
+    """Create the dataset, or resume it; refuse to touch an existing one without ``resume``."""
+    exists = (config.root / "meta" / "info.json").is_file()
+    if exists and not config.resume:
+        raise FileExistsError(
+            f"a dataset already exists at {config.root}. Pass resume=True to append to it, or choose a new "
+            f"root; nothing was changed."
+        )
+    if exists and repair_interrupted_save(config.root):
+        print(f"rolled back an interrupted save in {config.root}; the episodes saved before it are intact")
+    if not exists:
+        if config.root.exists() and any(config.root.iterdir()):
+            raise FileExistsError(f"{config.root} exists but is not a LeRobot dataset; choose an empty folder.")
+        check_writable(config.root.parent)
+        return LeRobotDataset.create(config.repo_id, config.fps, features=features, root=config.root,
+                                     robot_type=SO100SimRobot.name, use_videos=True, streaming_encoding=True)
+    dataset = LeRobotDataset.resume(config.repo_id, root=config.root, streaming_encoding=True)
+    check_same_features(dataset, features)
+    return dataset
+
+
+def check_writable(folder: Path) -> None:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / ".write-test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as error:
+        raise PermissionError(
+            f"cannot write to {folder} ({error.strerror}): point COURSE_WORKSPACE at a writable folder"
+        ) from error
+
+
+def check_same_features(dataset: LeRobotDataset, features: dict[str, dict]) -> None:
+    """Appending frames of another shape would corrupt the dataset: compare before recording."""
+    recorded = {key: (tuple(ft["shape"]), ft["dtype"]) for key, ft in dataset.meta.features.items() if key in features}
+    wanted = {key: (tuple(ft["shape"]), ft["dtype"]) for key, ft in features.items()}
+    if recorded != wanted:
+        differing = sorted(k for k in set(recorded) | set(wanted) if recorded.get(k) != wanted.get(k))
+        raise ValueError(
+            f"the dataset at {dataset.root} was recorded with other features ({differing} differ: "
+            f"dataset {[recorded.get(k) for k in differing]} vs now {[wanted.get(k) for k in differing]}). "
+            f"Record with the same cameras and image size, or into a new root."
+        )
+
+
+class EpisodeSpoiler:
+    """Spoils an episode the way a human demonstration goes wrong: a missed grasp or a drop."""
+
+    def __init__(self, kind: str | None, rng: np.random.Generator):
+        self.kind = kind
+        self.rng = rng
+        self.gripper_forced_open = False
+
+    def after_planning(self, robot: SO100SimRobot, color: str) -> None:
+        if self.kind == "nudged_cube":  # the expert now reaches for where the cube *was*
+            direction = self.rng.uniform(0, 2 * np.pi)
+            robot.sim.nudge_cube(color, 0.035 * np.array([np.cos(direction), np.sin(direction)]))
+
+    def adjust(self, action: np.ndarray, cube_height: float) -> np.ndarray:
+        if self.kind == "dropped_cube" and cube_height > DROP_HEIGHT:
+            self.gripper_forced_open = True
+        if self.gripper_forced_open:
+            action = action.copy()
+            action[GRIPPER_INDEX] = 100.0
+        return action
+
+
+def record_episode(robot: SO100SimRobot, dataset: LeRobotDataset, color: str, seed: int,
+                   spoiler: EpisodeSpoiler, config: RecordConfig) -> str | None:
+    """Record one attempt into the dataset's episode buffer; return why it failed, or None."""
+    sim = robot.sim
+    sim.reset(seed=seed, cube_color=color)
+    expert = ScriptedExpert(sim, color)
+    spoiler.after_planning(robot, color)
+    task = task_for(color)
+    highest = 0.0
+    for _ in range(expert.n_planned_steps + round(config.settle_s * config.fps)):
+        observation = robot.get_observation()
+        if config.privileged_state:
+            observation |= cube_pose_values(robot)
+        height = float(sim.cube_pose(color)[2])
+        highest = max(highest, height)
+        action = dict(zip(robot.action_features, spoiler.adjust(expert.act(), height).tolist()))
+        robot.send_action(action)
+        dataset.add_frame({**build_dataset_frame(dataset.features, observation, OBS_STR),
+                           **build_dataset_frame(dataset.features, action, ACTION), "task": task})
+    if sim.is_success(color):
+        return None
+    return "missed_grasp" if highest < LIFTED_HEIGHT else "dropped_cube"
+
+
+def cube_pose_values(robot: SO100SimRobot) -> dict[str, float]:
+    return {f"{color}_cube.{axis}": float(value) for color in CUBE_COLORS
+            for axis, value in zip(CUBE_POSE_NAMES, robot.sim.cube_pose(color))}
+
+
+SNAPSHOT = ".course_save_snapshot"
+
+
+def _dataset_files(root: Path) -> list[str]:
+    relative = (path.relative_to(root) for path in root.rglob("*") if path.is_file())
+    return sorted(str(path) for path in relative if not path.parts[0].startswith(SNAPSHOT))
+
+
+def begin_save(root: Path) -> None:
+    """Before saving an episode, remember the dataset as it is (its file list and its metadata).
+
+    The snapshot is written under a temporary name and renamed when complete, so a snapshot that
+    exists is always whole.
+    """
+    staging = root / f"{SNAPSHOT}.partial"
+    shutil.rmtree(staging, ignore_errors=True)
+    shutil.copytree(root / "meta", staging / "meta")
+    (staging / "files.json").write_text(json.dumps(_dataset_files(root)))
+    staging.rename(root / SNAPSHOT)
+
+
+def end_save(root: Path) -> None:
+    done = root / f"{SNAPSHOT}.done"
+    (root / SNAPSHOT).rename(done)  # one atomic step marks the save as complete
+    shutil.rmtree(done)
+
+
+def repair_interrupted_save(root: Path) -> bool:
+    """Undo a save that was killed half-way: restore the metadata, delete the files it added.
+
+    Also removes what a killed episode leaves behind (temporary frames and video fragments).
+    Returns whether a save had to be rolled back.
+    """
+    for leftover in [root / "images", root / f"{SNAPSHOT}.partial", root / f"{SNAPSHOT}.done", *root.glob("tmp*")]:
+        shutil.rmtree(leftover, ignore_errors=True)
+    snapshot = root / SNAPSHOT
+    if not snapshot.is_dir():
+        return False
+    kept = set(json.loads((snapshot / "files.json").read_text()))
+    for name in _dataset_files(root):
+        if name not in kept:
+            (root / name).unlink()
+    shutil.rmtree(root / "meta")
+    shutil.copytree(snapshot / "meta", root / "meta")
+    shutil.rmtree(snapshot)
+    return True
+
+
+def save_episode_safely(dataset: LeRobotDataset, config: RecordConfig) -> LeRobotDataset:
+    """Save and finalize, then reopen: a kill at any moment leaves a dataset that loads.
+
+    LeRobot keeps its parquet files open while recording and writes their footers only in
+    ``finalize()``; a dataset killed before that cannot be loaded. Finalizing after every episode
+    costs a fraction of a second and bounds the loss to the episode in progress; the snapshot
+    around the save covers a kill during the save itself.
+    """
+    begin_save(config.root)
+    try:
+        with SuppressProgressBars():  # one bar per saved episode would drown the recorder's own
+            dataset.save_episode()
+        dataset.finalize()
+        end_save(config.root)
+    except OSError as error:
+        if error.errno == errno.ENOSPC:
+            raise OSError(error.errno, f"disk full while saving episode {dataset.num_episodes} to {config.root}; the "
+                                       f"episodes saved before it are intact. Free space, then record again with "
+                                       f"resume=True.") from error
+        raise
+    return LeRobotDataset.resume(config.repo_id, root=config.root, streaming_encoding=True)
+
+
+def record_demonstrations(config: RecordConfig, progress: bool = True) -> RecordReport:
+    """Record ``config.num_episodes`` successful expert episodes, alternating cube colours.
+
+    Failed attempts are discarded and retried with a new scene. Colours alternate so each task
+    gets half of the episodes, which the stratified train/validation split relies on.
+    """
+    robot = make_robot(config)
+    dataset = open_dataset(config, dataset_features(robot, config.privileged_state))
+    # Seeded by how much is already recorded: a resumed session draws new scenes, not repeats.
+    rng = np.random.default_rng([config.seed, dataset.num_episodes])
+    report = RecordReport(fps=config.fps)
+    robot.connect()
+    bar = tqdm(total=config.num_episodes, desc="recording", unit="episode", disable=not progress)
+    start = time.perf_counter()
+    try:
+        while report.kept < config.num_episodes:
+            color = config.colors[dataset.num_episodes % len(config.colors)]
+            kind = rng.choice(PERTURBATIONS) if rng.random() < config.perturbation_rate else None
+            report.perturbed += kind is not None
+            scene_seed = int(rng.integers(2**31))
+            failure = record_episode(robot, dataset, color, scene_seed, EpisodeSpoiler(kind, rng), config)
+            if failure is not None:
+                dataset.clear_episode_buffer()
+                report.discarded[failure] = report.discarded.get(failure, 0) + 1
+                continue
+            report.frames += dataset.writer.episode_buffer["size"]
+            dataset = save_episode_safely(dataset, config)
+            report.kept += 1
+            bar.update()
+    finally:
+        bar.close()
+        robot.disconnect()
+        dataset.finalize()
+        repair_interrupted_save(config.root)
+    report.wall_s = time.perf_counter() - start
+    report.total_episodes = dataset.num_episodes
+    return report
+
+
+COURSE_DATASET = "so100_sim_pick_place"
+
+
+def course_record_config(course: CourseConfig) -> RecordConfig:
+    """The course dataset at this scale: both colours, both cameras, the cube poses stored too.
+
+    The poses are something no real robot records; they are kept only for the teaching baseline of
+    notebook 04, which trains on them, and dropped by every policy that uses the cameras.
+    """
+    sizes = course.sizes
+    name = f"{COURSE_DATASET}_{course.scale}"  # one dataset per scale: their image sizes differ
+    return RecordConfig(root=course.datasets_dir / name, repo_id=f"local/{name}",
+                        num_episodes=sizes.record_episodes, image_height=sizes.record_height,
+                        image_width=sizes.record_width, seed=course.seed, privileged_state=True)
+
+
+def ensure_demonstrations(course: CourseConfig, progress: bool = True) -> tuple[Path, RecordReport | None]:
+    """Record the course dataset, or only the episodes it still lacks; return its root.
+
+    Every notebook after 02 calls this, so each can run on its own: the first one to need the
+    data records it, the others reuse it from the workspace.
+    """
+    config = course_record_config(course)
+    existing = 0
+    if (config.root / "meta" / "info.json").is_file():
+        repair_interrupted_save(config.root)
+        existing = LeRobotDataset(config.repo_id, root=config.root).num_episodes
+    if existing >= config.num_episodes:
+        return config.root, None
+    config.num_episodes -= existing
+    config.resume = existing > 0
+    return config.root, record_demonstrations(config, progress=progress)
+
+
+def robot_and_leader_flags(course: CourseConfig, cameras: tuple[str, ...], height: int, width: int) -> list[str]:
+    """The ``--robot.*``/``--teleop.*`` flags: the simulator, or the real arms when ``COURSE_HARDWARE=1``.
+
+    Everything else in a ``lerobot-record`` command is the same for both, which is the point.
+    """
+    if not course.hardware:
+        specs = ", ".join(f"{name}: {{type: so100_sim_camera, width: {width}, height: {height}}}" for name in cameras)
+        return ["--robot.type=so100_sim", f"--robot.cameras={{{specs}}}", "--teleop.type=so100_expert_leader"]
+    if not course.leader_port:
+        raise ValueError("recording on hardware needs the leader arm's port too: set COURSE_LEADER_PORT "
+                         "(find it with `lerobot-find-port`)")
+    specs = ", ".join(f"{name}: {{type: opencv, index_or_path: {index}, width: {width}, height: {height}, fps: 30}}"
+                      for index, name in enumerate(cameras))
+    return ["--robot.type=so100_follower", f"--robot.port={course.robot_port}", "--robot.id=follower",
+            f"--robot.cameras={{{specs}}}",
+            "--teleop.type=so100_leader", f"--teleop.port={course.leader_port}", "--teleop.id=leader"]
+
+
+def lerobot_record_command(course: CourseConfig, root: Path, repo_id: str, task: str, num_episodes: int,
+                           episode_time_s: float = 12.0, reset_time_s: float = 2.0,
+                           cameras: tuple[str, ...] = ("front", "wrist"), image_height: int = 480,
+                           image_width: int = 640, resume: bool = False) -> list[str]:
+    """The ``lerobot-record`` command a learner types, for the simulator or (``COURSE_HARDWARE=1``) the arm."""
+    if not task.strip():
+        raise ValueError("a task string is required (e.g. 'pick the red cube and place it in the bin'): "
+                         "policies conditioned on language learn nothing from an empty instruction")
+    timing = []
+    if not course.hardware:  # the virtual leader keeps in step with the record/reset rhythm
+        timing = [f"--teleop.episode_time_s={episode_time_s}", f"--teleop.reset_time_s={reset_time_s}"]
+    return [
+        "lerobot-record", *robot_and_leader_flags(course, cameras, image_height, image_width), *timing,
+        f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", f"--dataset.single_task={task}",
+        f"--dataset.num_episodes={num_episodes}",
+        f"--dataset.episode_time_s={episode_time_s}", f"--dataset.reset_time_s={reset_time_s}",
+        "--dataset.push_to_hub=false", "--dataset.no_stamp=true", "--dataset.streaming_encoding=true",
+        "--display_data=false", "--play_sounds=false", f"--resume={str(resume).lower()}",
+    ]
