@@ -165,18 +165,15 @@ def test_lerobot_record_cli_writes_a_local_v3_dataset(tmp_path):
     """The tutorial's hardware command, with the simulated arm and the expert as leader."""
     from lerobot.datasets import LeRobotDataset
 
+    from course_lib.config import CourseConfig
+    from course_lib.lerobot_cli import run_lerobot_cli
+    from course_lib.record import lerobot_record_command
+
     root = tmp_path / "dataset"
-    command = [
-        os.path.join(os.path.dirname(sys.executable), "lerobot-record"),
-        "--robot.type=so100_sim",
-        "--robot.cameras={front: {type: so100_sim_camera, width: 128, height: 96}}",
-        "--teleop.type=so100_expert_leader", "--teleop.episode_time_s=1", "--teleop.reset_time_s=0.5",
-        "--dataset.repo_id=local/cli_test", f"--dataset.root={root}", f"--dataset.single_task={TASK}",
-        "--dataset.num_episodes=2", "--dataset.episode_time_s=1", "--dataset.reset_time_s=0.5",
-        "--dataset.push_to_hub=false", "--display_data=false", "--play_sounds=false",
-    ]
-    env = {**os.environ, "HF_LEROBOT_CALIBRATION": str(tmp_path / "calibration")}
-    subprocess.run(command, check=True, capture_output=True, env=env, timeout=300)
+    command = lerobot_record_command(CourseConfig(), root, "local/cli_test", TASK, num_episodes=2,
+                                     episode_time_s=1, reset_time_s=0.5, cameras=("front",),
+                                     image_height=96, image_width=128)
+    run_lerobot_cli(command, HF_LEROBOT_CALIBRATION=str(tmp_path / "calibration"))
     dataset = LeRobotDataset("local/cli_test", root=root)
     assert dataset.num_episodes == 2
     assert dataset.meta.robot_type == "so100_sim"

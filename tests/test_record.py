@@ -186,3 +186,20 @@ def test_killed_recorder_loses_at_most_the_current_episode_and_resumes(tmp_path)
     report = record_demonstrations(small_config(root, num_episodes=1, cameras=("front",), resume=True), progress=False)
     assert report.total_episodes >= 3  # at least the two saved before the kill, plus the new one
     assert validate_episodes(load_local_dataset(root), n=3).ok
+
+
+def test_teleop_recorder_records_what_the_sliders_command(tmp_path):
+    from course_lib.record import TeleopRecorder
+    from course_lib.teleoperators import SO100SliderLeader, SO100SliderLeaderConfig
+
+    leader = SO100SliderLeader(SO100SliderLeaderConfig())
+    recorder = TeleopRecorder(small_config(tmp_path / "teleop", num_episodes=1, cameras=("front",)), leader)
+    recorder.start()
+    for pan in (10.0, 20.0, 30.0):  # a learner dragging the shoulder_pan slider
+        time.sleep(0.3)
+        leader.set_targets({"shoulder_pan.pos": pan})
+    time.sleep(0.3)
+    assert recorder.latest_frame.shape == (48, 64, 3)
+    assert recorder.stop(save_anyway=True)
+    frames = load_local_dataset(tmp_path / "teleop").hf_dataset["action"]
+    assert [round(float(a[0])) for a in frames][-1] == 30
