@@ -27,6 +27,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from lerobot.configs.video import RGBEncoderConfig
 from lerobot.datasets import LeRobotDataset
 from lerobot.utils.constants import ACTION, OBS_STR
 from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_features
@@ -68,6 +69,9 @@ class RecordConfig:
     """Frames recorded after the expert's plan ends, so the episode shows the arm at rest."""
     privileged_state: bool = False
     """Also store both cubes' poses as ``observation.environment_state`` (for teaching baselines)."""
+    video_codec: str = "h264"
+    """H.264 encodes about twice as fast as LeRobot's default AV1 (``"libsvtav1"``) on a 2-core CPU
+    at 480×640, at the cost of larger files; both decode fast for training."""
     resume: bool = False
 
     def __post_init__(self) -> None:
@@ -140,10 +144,20 @@ def open_dataset(config: RecordConfig, features: dict[str, dict]) -> LeRobotData
             raise FileExistsError(f"{config.root} exists but is not a LeRobot dataset; choose an empty folder.")
         check_writable(config.root.parent)
         return LeRobotDataset.create(config.repo_id, config.fps, features=features, root=config.root,
-                                     robot_type=SO100SimRobot.name, use_videos=True, streaming_encoding=True)
-    dataset = LeRobotDataset.resume(config.repo_id, root=config.root, streaming_encoding=True)
+                                     robot_type=SO100SimRobot.name, use_videos=True, **encoding_options(config))
+    dataset = LeRobotDataset.resume(config.repo_id, root=config.root, **encoding_options(config))
     check_same_features(dataset, features)
     return dataset
+
+
+def encoding_options(config: RecordConfig) -> dict:
+    """Encode video while recording (no temporary PNGs), one encoder thread per camera.
+
+    More encoder threads only fight the renderer and the control loop for the same two cores.
+    """
+    preset = "ultrafast" if config.video_codec == "h264" else None  # None: LeRobot's preset for the codec
+    return {"streaming_encoding": True, "encoder_threads": 1,
+            "rgb_encoder": RGBEncoderConfig(vcodec=config.video_codec, preset=preset)}
 
 
 def check_writable(folder: Path) -> None:
@@ -290,7 +304,7 @@ def save_episode_safely(dataset: LeRobotDataset, config: RecordConfig) -> LeRobo
                                        f"episodes saved before it are intact. Free space, then record again with "
                                        f"resume=True.") from error
         raise
-    return LeRobotDataset.resume(config.repo_id, root=config.root, streaming_encoding=True)
+    return LeRobotDataset.resume(config.repo_id, root=config.root, **encoding_options(config))
 
 
 def record_demonstrations(config: RecordConfig, progress: bool = True) -> RecordReport:
@@ -332,29 +346,29 @@ def record_demonstrations(config: RecordConfig, progress: bool = True) -> Record
     return report
 
 
-COURSE_DATASET = "so100_sim_pick_place"
+def course_record_config(course: CourseConfig, colors: tuple[str, ...] = CUBE_COLORS) -> RecordConfig:
+    """A course dataset at this scale: both cameras, the cube poses stored too.
 
-
-def course_record_config(course: CourseConfig) -> RecordConfig:
-    """The course dataset at this scale: both colours, both cameras, the cube poses stored too.
-
-    The poses are something no real robot records; they are kept only for the teaching baseline of
-    notebook 04, which trains on them, and dropped by every policy that uses the cameras.
+    With both colours it holds two tasks (the language-conditioned policies of later notebooks
+    need that); with one colour it is the single-task dataset the baselines of notebook 04 train
+    on. The poses are something no real robot records; only the teaching baseline uses them.
     """
     sizes = course.sizes
-    name = f"{COURSE_DATASET}_{course.scale}"  # one dataset per scale: their image sizes differ
-    return RecordConfig(root=course.datasets_dir / name, repo_id=f"local/{name}",
+    task = "pick_place" if set(colors) == set(CUBE_COLORS) else "pick_" + "_".join(colors)
+    name = f"so100_sim_{task}_{course.scale}"  # one dataset per scale: their image sizes differ
+    return RecordConfig(root=course.datasets_dir / name, repo_id=f"local/{name}", colors=tuple(colors),
                         num_episodes=sizes.record_episodes, image_height=sizes.record_height,
                         image_width=sizes.record_width, seed=course.seed, privileged_state=True)
 
 
-def ensure_demonstrations(course: CourseConfig, progress: bool = True) -> tuple[Path, RecordReport | None]:
-    """Record the course dataset, or only the episodes it still lacks; return its root.
+def ensure_demonstrations(course: CourseConfig, colors: tuple[str, ...] = CUBE_COLORS,
+                          progress: bool = True) -> tuple[Path, RecordReport | None]:
+    """Record a course dataset, or only the episodes it still lacks; return its root.
 
     Every notebook after 02 calls this, so each can run on its own: the first one to need the
     data records it, the others reuse it from the workspace.
     """
-    config = course_record_config(course)
+    config = course_record_config(course, colors)
     existing = 0
     if (config.root / "meta" / "info.json").is_file():
         repair_interrupted_save(config.root)
