@@ -46,18 +46,25 @@ class Sizes:
     lerobot_record_episodes: int
     """Episodes recorded through ``lerobot-record``, which runs in real time."""
     lerobot_record_episode_s: float
+    sanity_steps: int
+    """Steps of the quick training run that checks loss, gradients and data speed before the real one."""
+    eval_episodes: int
+    """Simulated episodes a trained policy is evaluated on in the notebooks (benchmarks use 100)."""
 
 
 SIZES: dict[str, Sizes] = {
     "smoke": Sizes(image_height=96, image_width=128, demo_seconds=1.0, min_free_disk_gb=2,
                    record_episodes=4, record_height=96, record_width=128,
-                   lerobot_record_episodes=1, lerobot_record_episode_s=2.0),
+                   lerobot_record_episodes=1, lerobot_record_episode_s=2.0,
+                   sanity_steps=3, eval_episodes=1),
     "workshop": Sizes(image_height=240, image_width=320, demo_seconds=10.0, min_free_disk_gb=10,
                       record_episodes=50, record_height=96, record_width=128,
-                      lerobot_record_episodes=2, lerobot_record_episode_s=10.0),
+                      lerobot_record_episodes=2, lerobot_record_episode_s=10.0,
+                      sanity_steps=100, eval_episodes=10),
     "full": Sizes(image_height=480, image_width=640, demo_seconds=10.0, min_free_disk_gb=50,
                   record_episodes=50, record_height=480, record_width=640,
-                  lerobot_record_episodes=2, lerobot_record_episode_s=10.0),
+                  lerobot_record_episodes=2, lerobot_record_episode_s=10.0,
+                  sanity_steps=200, eval_episodes=100),
 }
 
 

@@ -72,3 +72,21 @@ def check_spoiled_tracking(tracking_ok: bool | None) -> bool:
     if tracking_ok is None:
         return _report(None, "", hint)
     return _report(not tracking_ok, "the check caught the shifted elbow column", hint)
+
+
+def check_best_step(answer: int | None, result) -> bool:
+    """04_finetune, exercise 1: the step of the kept checkpoint."""
+    hint = "the training result has best_step; the validation loss can rise again after it (over-fitting)"
+    if answer is None:
+        return _report(None, "", hint)
+    return _report(int(answer) == result.best_step, f"step {result.best_step} had the lowest validation loss", hint)
+
+
+def check_wilson(interval) -> bool:
+    """04_finetune, exercise 2: the 95 % Wilson interval of 8/10."""
+    hint = "wilson_interval(8, 10) from course_lib.evaluate; it is wide: (0.49, 0.94)"
+    if interval is None:
+        return _report(None, "", hint)
+    low, high = interval
+    ok = abs(low - 0.490) < 0.005 and abs(high - 0.943) < 0.005
+    return _report(ok, "8/10 is compatible with 49–94 %: it overlaps 6/10's interval, so no clear winner", hint)

@@ -12,6 +12,7 @@ import sys
 STAGES = {
     "sim": "course_lib.bench.sim",
     "record": "course_lib.bench.record",
+    "train": "course_lib.bench.train",
 }
 
 

@@ -1,0 +1,184 @@
+"""Does the trained policy actually solve the task? Run it in the simulator and count.
+
+A low validation loss is not success: a policy can predict the average motion well and still
+miss every cube. The only honest number is the success rate over many seeded episodes, with its
+uncertainty: 8 successes out of 10 is compatible with anything from 49 % to 94 %.
+
+We drive LeRobot's own evaluation loop (``eval_policy`` from ``lerobot-eval``) on our simulated
+env (``SO100SimEnvConfig``, i.e. ``--env.type=so100_sim``), so the numbers here are the numbers
+``lerobot-eval --policy.path=<checkpoint>/pretrained_model --env.type=so100_sim`` reports. Seeds start
+at ``start_seed`` (default 10 000), far from the seeds a recorder uses for training episodes.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+from lerobot.envs import close_envs, make_env, make_env_pre_post_processors
+from lerobot.configs.policies import PreTrainedConfig
+from lerobot.policies import get_policy_class, make_pre_post_processors
+from lerobot.scripts.lerobot_eval import eval_policy, rollout
+from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, PRETRAINED_MODEL_DIR
+
+from course_lib.envs import SO100SimEnvConfig
+
+DEFAULT_START_SEED = 10_000
+
+
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """95 % (for ``z=1.96``) Wilson score interval of a success rate.
+
+    Unlike the textbook ``p ± z·sqrt(p(1−p)/n)`` it stays inside [0, 1] and does not collapse to a
+    zero width at 0/n or n/n, which matters for the small n of robot evaluations.
+    """
+    if n <= 0:
+        raise ValueError("The Wilson interval needs at least one episode (n >= 1).")
+    if not 0 <= successes <= n:
+        raise ValueError(f"successes must be between 0 and n={n}, got {successes}.")
+    p = successes / n
+    denominator = 1 + z**2 / n
+    centre = (p + z**2 / (2 * n)) / denominator
+    half_width = z * math.sqrt(p * (1 - p) / n + z**2 / (4 * n**2)) / denominator
+    return max(0.0, centre - half_width), min(1.0, centre + half_width)
+
+
+@dataclass
+class EvalResult:
+    """Per-episode outcomes and the success rate with its 95 % Wilson interval."""
+
+    successes: list[bool]
+    seeds: list[int]
+    success_rate: float
+    interval: tuple[float, float]
+    wall_s: float
+    video_paths: list[str] = field(default_factory=list)
+
+    def __str__(self) -> str:
+        low, high = self.interval
+        return (f"{sum(self.successes)}/{len(self.successes)} successes = {self.success_rate:.0%} "
+                f"(95 % CI {low:.0%}–{high:.0%}), {self.wall_s:.0f} s")
+
+
+def resolve_checkpoint(path: Path) -> Path:
+    """Accept a run folder, a checkpoint folder (``best``, ``000500``) or its ``pretrained_model``."""
+    path = Path(path)
+    for candidate in (path / "checkpoints" / "best" / PRETRAINED_MODEL_DIR, path / PRETRAINED_MODEL_DIR, path):
+        if (candidate / "config.json").is_file():
+            return candidate
+    raise FileNotFoundError(
+        f"No trained policy under {path}: expected <run>/checkpoints/best/{PRETRAINED_MODEL_DIR}/config.json. "
+        "Train one with course_lib.train first, or pass the checkpoint folder itself."
+    )
+
+
+def load_policy(checkpoint: Path, device: str = "cpu"):
+    """Policy and its saved pre/post-processors (the training statistics travel with the model)."""
+    model_dir = resolve_checkpoint(checkpoint)
+    policy_config = PreTrainedConfig.from_pretrained(model_dir)
+    policy_config.device = device
+    policy_config.pretrained_path = model_dir
+    policy = get_policy_class(policy_config.type).from_pretrained(model_dir, config=policy_config)
+    policy.eval()
+    preprocessor, postprocessor = make_pre_post_processors(
+        policy_config, pretrained_path=model_dir,
+        preprocessor_overrides={"device_processor": {"device": device}},
+    )
+    return policy, preprocessor, postprocessor
+
+
+def env_config_for(policy, cube_color: str = "red", episode_length: int = 300) -> SO100SimEnvConfig:
+    """An env that provides what the policy was trained on: its cameras, at their size, and the
+    privileged cube poses if the policy reads ``observation.environment_state``."""
+    image_shapes = {name.removeprefix(f"{OBS_IMAGES}."): feature.shape
+                    for name, feature in policy.config.input_features.items() if name.startswith(OBS_IMAGES)}
+    cameras = tuple(image_shapes) or ("front",)  # the env always renders one camera
+    _, height, width = next(iter(image_shapes.values()), (3, 96, 128))
+    return SO100SimEnvConfig(
+        cube_color=cube_color, cameras=cameras, observation_height=height, observation_width=width,
+        episode_length=episode_length, privileged_state=OBS_ENV_STATE in policy.config.input_features,
+    )
+
+
+def _vector_env(env_config: SO100SimEnvConfig):
+    envs = make_env(env_config, n_envs=1)
+    return envs, next(iter(next(iter(envs.values())).values()))
+
+
+def evaluate(
+    checkpoint: Path,
+    n_episodes: int = 100,
+    start_seed: int = DEFAULT_START_SEED,
+    cube_color: str = "red",
+    episode_length: int = 300,
+    videos_dir: Path | None = None,
+    n_videos: int = 0,
+    device: str = "cpu",
+) -> EvalResult:
+    """Run ``n_episodes`` seeded episodes with LeRobot's ``eval_policy``; optionally save ``n_videos`` mp4s."""
+    policy, preprocessor, postprocessor = load_policy(checkpoint, device)
+    env_config = env_config_for(policy, cube_color, episode_length)
+    env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_config, policy.config)
+    envs, env = _vector_env(env_config)
+    try:
+        with torch.no_grad():
+            info = eval_policy(env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor,
+                               n_episodes=n_episodes, start_seed=start_seed, max_episodes_rendered=n_videos,
+                               videos_dir=Path(videos_dir) if videos_dir else None)
+    finally:
+        close_envs(envs)
+    successes = [bool(episode["success"]) for episode in info["per_episode"]]
+    return EvalResult(
+        successes=successes, seeds=[episode["seed"] for episode in info["per_episode"]],
+        success_rate=float(np.mean(successes)), interval=wilson_interval(sum(successes), len(successes)),
+        wall_s=info["aggregated"]["eval_s"], video_paths=info.get("video_paths", []),
+    )
+
+
+def episode_frames(
+    checkpoint: Path, seed: int = DEFAULT_START_SEED, cube_color: str = "red", episode_length: int = 300,
+) -> tuple[np.ndarray, bool]:
+    """The front-camera frames ``(T, H, W, 3)`` of one episode and whether it succeeded, for a video."""
+    policy, preprocessor, postprocessor = load_policy(checkpoint)
+    env_config = env_config_for(policy, cube_color, episode_length)
+    env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_config, policy.config)
+    envs, env = _vector_env(env_config)
+    frames: list[np.ndarray] = []
+    try:
+        policy.reset()
+        with torch.no_grad():
+            data = rollout(env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor,
+                           seeds=[seed], render_callback=lambda vec_env: frames.append(vec_env.envs[0].render()))
+    finally:
+        close_envs(envs)
+    return np.stack(frames), bool(data["success"].any())
+
+
+def main(argv: list[str] | None = None) -> int:
+    import argparse
+
+    parser = argparse.ArgumentParser(description="Success rate of a trained policy in the SO-100 simulator.")
+    parser.add_argument("checkpoint", type=Path, help="run folder, checkpoint folder or pretrained_model")
+    parser.add_argument("--episodes", type=int, default=100)
+    parser.add_argument("--start-seed", type=int, default=DEFAULT_START_SEED)
+    parser.add_argument("--cube-color", default="red")
+    parser.add_argument("--videos-dir", type=Path)
+    parser.add_argument("--videos", type=int, default=0)
+    parser.add_argument("--threads", type=int)
+    args = parser.parse_args(argv)
+    if args.threads:
+        torch.set_num_threads(args.threads)
+    result = evaluate(args.checkpoint, args.episodes, args.start_seed, args.cube_color,
+                      videos_dir=args.videos_dir, n_videos=args.videos)
+    print(result)
+    print(json.dumps({"successes": sum(result.successes), "n": len(result.successes),
+                      "success_rate": result.success_rate, "interval": result.interval}))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,754 @@
+"""Train an ACT or Diffusion policy on a recorded dataset, with the habits that make results trustworthy.
+
+Everything heavy comes from LeRobot: the policy classes (``make_policy``), the normalising
+pre/post-processors (``make_pre_post_processors``), the AdamW optimizer and cosine-with-warm-up
+scheduler configs, the training step (``update_policy`` from ``lerobot-train``), the episode-aware
+sampler and the checkpoint layout (``save_checkpoint`` / ``load_training_state``). What this module
+adds is what a course needs around them:
+
+* an **episode-level validation split** (saved next to the dataset by :mod:`course_lib.datasets`)
+  and a validation loss every ``eval_every`` steps, because the training loss alone cannot tell
+  memorising from learning;
+* **early stopping** after ``patience`` evaluations without improvement, and the **best**
+  checkpoint (lowest validation loss) linked as ``checkpoints/best``, not merely the last one;
+* **resume** after an interruption: run the same command again and training continues at the
+  saved step; a different config is refused, naming the fields that differ;
+* clear errors for a dataset that lacks a feature the policy wants, for a validation split that is
+  empty or too small, and a stop (keeping the last good checkpoint) when the loss turns NaN;
+* TensorBoard logs (train/val loss, learning rate, gradient norm) in ``<output_dir>/tensorboard``,
+  W&B only when asked for (``--wandb``).
+
+Command line (one process, CPU or one GPU)::
+
+    python -m course_lib.train --dataset-root workspace/datasets/pick_red --policy act \\
+        --scale workshop --output-dir workspace/checkpoints/act_pick_red
+
+The same entry point runs under Hugging Face Accelerate, which handles device placement, DDP and
+mixed precision::
+
+    accelerate launch --num_processes 1 -m course_lib.train --dataset-root ... --policy act
+    accelerate launch --multi_gpu --num_processes 4 --mixed_precision bf16 \\
+        -m course_lib.train --dataset-root ... --policy act --scale full
+
+With N processes every step sees N × ``batch_size`` samples; only the main process logs and writes
+checkpoints.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import math
+import shutil
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from lerobot.common.train_utils import (
+    get_step_checkpoint_dir,
+    load_training_state,
+    save_checkpoint,
+    update_last_checkpoint,
+)
+from lerobot.configs.default import DatasetConfig, WandBConfig
+from lerobot.configs.train import TrainPipelineConfig
+from lerobot.datasets import EpisodeAwareSampler, LeRobotDataset, compute_sampler_state
+from lerobot.datasets.factory import resolve_delta_timestamps
+from lerobot.optim.factory import make_optimizer_and_scheduler
+from lerobot.optim.optimizers import AdamWConfig
+from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+from lerobot.policies import make_policy, make_policy_config, make_pre_post_processors
+from lerobot.scripts.lerobot_train import update_policy
+from lerobot.utils.constants import CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, PRETRAINED_MODEL_DIR, TRAINING_STATE_DIR
+from lerobot.utils.feature_utils import dataset_to_policy_features
+from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
+from lerobot.utils.random_utils import set_seed
+from safetensors.torch import load_model
+from tqdm.auto import tqdm
+
+from course_lib.datasets import Split, load_local_dataset, load_split, save_split, split_episodes, split_path
+
+log = logging.getLogger(__name__)
+
+PolicyType = Literal["act", "diffusion"]
+BEST_CHECKPOINT_LINK = "best"
+COURSE_CONFIG_FILE = "course_train_config.json"
+PROGRESS_FILE = "course_progress.json"
+GRAD_NORM_WARNING = 10.0
+RESUME_MAY_CHANGE = ("max_steps_this_run", "num_workers", "threads", "wandb", "device", "mixed_precision")
+"""Fields that do not change what is learned, so a resumed run may set them differently."""
+
+
+# ── Configuration ───────────────────────────────────────────────────────────────────────────
+
+
+@dataclass(frozen=True)
+class TrainSizes:
+    """The numbers a scale changes: run length, batch and model size. Suggested for ``config.Sizes``."""
+
+    steps: int
+    batch_size: int
+    eval_every: int
+    warmup_steps: int
+    policy_options: dict[str, Any] = field(default_factory=dict)
+
+
+TRAIN_SIZES: dict[str, dict[str, TrainSizes]] = {
+    # Seconds on a CPU: proves the pipeline runs, learns nothing.
+    "smoke": {
+        "act": TrainSizes(steps=4, batch_size=2, eval_every=2, warmup_steps=1, policy_options={
+            "dim_model": 32, "dim_feedforward": 64, "n_heads": 2, "n_encoder_layers": 1,
+            "n_vae_encoder_layers": 1, "latent_dim": 8, "chunk_size": 10, "n_action_steps": 10}),
+        "diffusion": TrainSizes(steps=4, batch_size=2, eval_every=2, warmup_steps=1, policy_options={
+            "down_dims": (16, 32), "diffusion_step_embed_dim": 16, "n_groups": 4, "horizon": 8,
+            "n_action_steps": 4, "num_inference_steps": 2, "crop_shape": None}),
+    },
+    # A laptop CPU: measured ≈ 1.5 steps/s with one thread (front camera 96×128 + joint state), so
+    # 3000 steps ≈ 35 min; state-only inputs (PRIVILEGED_FEATURES, batch 32) run ≈ 5 steps/s.
+    "workshop": {
+        "act": TrainSizes(steps=3000, batch_size=16, eval_every=250, warmup_steps=100, policy_options={
+            "dim_model": 128, "dim_feedforward": 512, "n_heads": 4, "n_encoder_layers": 2,
+            "n_vae_encoder_layers": 2, "chunk_size": 30, "n_action_steps": 15}),
+        "diffusion": TrainSizes(steps=1500, batch_size=16, eval_every=250, warmup_steps=100, policy_options={
+            "down_dims": (64, 128, 256), "diffusion_step_embed_dim": 64, "crop_shape": (84, 112),
+            "num_inference_steps": 10, "noise_scheduler_type": "DDIM"}),
+    },
+    # LeRobot's standard model sizes, for a GPU.
+    "full": {
+        "act": TrainSizes(steps=100_000, batch_size=8, eval_every=5000, warmup_steps=1000),
+        "diffusion": TrainSizes(steps=200_000, batch_size=64, eval_every=10_000, warmup_steps=500),
+    },
+}
+
+
+CAMERA_FEATURES = ("observation.state", "observation.images.front")
+"""What a real robot has: joint state and a camera. The policy must find the cube in the image."""
+PRIVILEGED_FEATURES = ("observation.state", "observation.environment_state")
+"""Joint state plus the simulator's cube poses: a teaching baseline that isolates learning the motion."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """One training run. Build it from a scale with :func:`preset`, then override what you study."""
+
+    dataset_root: Path
+    output_dir: Path
+    policy: PolicyType = "act"
+    repo_id: str | None = None
+    features: tuple[str, ...] | None = None
+    """Observation features the policy reads, e.g. ``("observation.state", "observation.images.front")``.
+    ``None`` takes every observation feature of the dataset (LeRobot's behaviour)."""
+    steps: int = 3000
+    batch_size: int = 16
+    lr: float = 1e-4
+    """1e-4: from scratch, ACT's preset 1e-5 (meant for fine-tuning a pretrained backbone) barely moves."""
+    weight_decay: float = 1e-4
+    warmup_steps: int = 100
+    final_lr_fraction: float = 0.1
+    grad_clip_norm: float = 10.0
+    eval_every: int = 250
+    patience: int = 3
+    val_fraction: float = 0.1
+    min_val_frames: int = 30
+    max_val_frames: int = 512
+    """Validation frames per evaluation, spread evenly over the held-out episodes (keeps evals cheap)."""
+    seed: int = 0
+    num_workers: int = 0
+    """0 on CPU: worker processes compete with the training step for the same few cores."""
+    device: str = "auto"
+    mixed_precision: Literal["no", "bf16", "fp16"] | None = None
+    """``None`` lets ``accelerate launch --mixed_precision ...`` (or its saved config) decide."""
+    policy_options: dict[str, Any] = field(default_factory=dict)
+    """Extra fields of LeRobot's ``ACTConfig`` / ``DiffusionConfig`` (``dim_model``, ``chunk_size``…)."""
+    threads: int | None = None
+    """Torch CPU threads; 1–2 on a shared laptop, where more threads contend and slow every step."""
+    wandb: bool = False
+    max_steps_this_run: int | None = None
+    """Stop after this many steps in this call, with a checkpoint, to resume later; the schedule still
+    spans ``steps``. (After a crash or kill, a rerun resumes from the last evaluation's checkpoint.)"""
+
+    def to_json(self) -> dict:
+        values = asdict(self)
+        values.update(dataset_root=str(self.dataset_root), output_dir=str(self.output_dir))
+        return json.loads(json.dumps(values))  # tuples → lists, as they come back from disk
+
+
+def preset(
+    scale: str, policy: PolicyType, dataset_root: Path, output_dir: Path, **overrides: Any
+) -> TrainConfig:
+    """The :class:`TrainConfig` of a course scale (``smoke`` | ``workshop`` | ``full``) for a policy."""
+    if scale not in TRAIN_SIZES:
+        raise ValueError(f"Unknown scale {scale!r}; choose one of {', '.join(TRAIN_SIZES)}.")
+    sizes = TRAIN_SIZES[scale][policy]
+    config = TrainConfig(
+        dataset_root=Path(dataset_root), output_dir=Path(output_dir), policy=policy, steps=sizes.steps,
+        batch_size=sizes.batch_size, eval_every=sizes.eval_every, warmup_steps=sizes.warmup_steps,
+        policy_options=dict(sizes.policy_options),
+    )
+    options = {**config.policy_options, **overrides.pop("policy_options", {})}
+    return replace(config, policy_options=options, **overrides)
+
+
+# ── Early stopping ──────────────────────────────────────────────────────────────────────────
+
+
+@dataclass
+class EarlyStopping:
+    """Remembers the best validation loss and says when ``patience`` evaluations brought nothing better."""
+
+    patience: int = 3
+    min_delta: float = 0.0
+    best_loss: float = math.inf
+    best_step: int | None = None
+    evals_without_improvement: int = 0
+    history: list[tuple[int, float]] = field(default_factory=list)
+
+    def update(self, step: int, val_loss: float) -> bool:
+        """Record one evaluation; return True when this one is the new best."""
+        self.history.append((step, val_loss))
+        if val_loss < self.best_loss - self.min_delta:
+            self.best_loss, self.best_step, self.evals_without_improvement = val_loss, step, 0
+            return True
+        self.evals_without_improvement += 1
+        return False
+
+    @property
+    def should_stop(self) -> bool:
+        return self.evals_without_improvement >= self.patience
+
+
+@dataclass
+class TrainResult:
+    """What a run produced: where the best model is, and the curves to look at."""
+
+    output_dir: Path
+    best_checkpoint: Path | None
+    best_step: int | None
+    best_val_loss: float
+    final_step: int
+    stop_reason: str
+    """``"finished"``, ``"early_stopping"``, ``"paused"`` (``max_steps_this_run``) or ``"nan_loss"``."""
+    train_losses: list[tuple[int, float]]
+    """(step, action loss): the part of the training loss that the validation loss also measures."""
+    val_losses: list[tuple[int, float]]
+    wall_s: float
+    message: str = ""
+
+
+# ── Data ────────────────────────────────────────────────────────────────────────────────────
+
+
+def load_or_make_split(dataset: LeRobotDataset, config: TrainConfig) -> Split:
+    """The dataset's saved episode split, or a new one saved next to it so every run shares it."""
+    path = split_path(dataset)
+    if path.is_file():
+        return load_split(path)
+    split = split_episodes(dataset, val_fraction=config.val_fraction, seed=config.seed)
+    save_split(split, path)
+    return split
+
+
+def check_split(split: Split, dataset: LeRobotDataset, config: TrainConfig) -> None:
+    """Refuse a validation set that cannot give a meaningful loss (none, or too few frames)."""
+    if not split.val:
+        raise ValueError(
+            f"The validation split in {split_path(dataset)} has no episodes, so overfitting cannot be "
+            "detected. Delete that file to make a new split, or record more episodes (10+ per task)."
+        )
+    lengths = dataset.meta.episodes["length"]
+    val_frames = sum(int(lengths[episode]) for episode in split.val)
+    if val_frames < config.min_val_frames:
+        raise ValueError(
+            f"The validation split has only {val_frames} frames (< min_val_frames={config.min_val_frames}). "
+            "Record more or longer episodes, or raise val_fraction and delete "
+            f"{split_path(dataset)} to split again."
+        )
+
+
+def select_input_features(policy_config, dataset: LeRobotDataset, wanted: tuple[str, ...] | None) -> None:
+    """Give the policy exactly the requested observation features, or say which ones are missing."""
+    if wanted is None:
+        return  # make_policy takes every observation feature of the dataset
+    available = dataset_to_policy_features(dataset.meta.features)
+    missing = [name for name in wanted if name not in available]
+    if missing:
+        observed = sorted(name for name in available if name.startswith("observation."))
+        raise ValueError(
+            f"The policy wants {missing}, which the dataset at {dataset.root} does not have. "
+            f"It has {observed}. Choose features from that list, or record the dataset with that "
+            "camera/feature."
+        )
+    policy_config.input_features = {name: available[name] for name in wanted}
+
+
+def episode_dataset(config: TrainConfig, episodes: list[int], delta_timestamps: dict) -> LeRobotDataset:
+    return LeRobotDataset(
+        config.repo_id or f"local/{Path(config.dataset_root).name}", root=config.dataset_root,
+        episodes=episodes, delta_timestamps=delta_timestamps, return_uint8=True,
+    )
+
+
+def spread_subset(dataset: LeRobotDataset, max_frames: int) -> torch.utils.data.Dataset:
+    """At most ``max_frames`` frames evenly spaced over the dataset: every held-out episode counts."""
+    if len(dataset) <= max_frames:
+        return dataset
+    indices = np.linspace(0, len(dataset) - 1, max_frames).round().astype(int).tolist()
+    return torch.utils.data.Subset(dataset, indices)
+
+
+def images_to_float(batch: dict, camera_keys: list[str]) -> dict:
+    """uint8 frames (cheap to load) → float in [0, 1], what the policies' normalisers expect."""
+    for key in camera_keys:
+        if key in batch and batch[key].dtype == torch.uint8:
+            batch[key] = batch[key].to(torch.float32) / 255.0
+    return batch
+
+
+def endless(loader: torch.utils.data.DataLoader) -> Iterator[dict]:
+    while True:
+        yield from loader
+
+
+# ── Building the LeRobot pieces ─────────────────────────────────────────────────────────────
+
+
+def policy_config_for(config: TrainConfig, device: str):
+    """LeRobot's ``ACTConfig`` / ``DiffusionConfig`` without downloads and without hub pushes."""
+    return make_policy_config(
+        config.policy, device=device, push_to_hub=False, pretrained_backbone_weights=None,
+        **{name: tuple(value) if isinstance(value, list) else value
+           for name, value in config.policy_options.items()},
+    )
+
+
+def pipeline_config(config: TrainConfig, policy_config, train_episodes: list[int]) -> TrainPipelineConfig:
+    """The ``lerobot-train`` config equivalent to ours: saved with every checkpoint, so the
+    checkpoint is a normal LeRobot checkpoint (``lerobot-eval --policy.path=...`` loads it)."""
+    return TrainPipelineConfig(
+        dataset=DatasetConfig(repo_id=config.repo_id or f"local/{Path(config.dataset_root).name}",
+                              root=str(config.dataset_root), episodes=train_episodes),
+        policy=policy_config,
+        output_dir=Path(config.output_dir),
+        steps=config.steps,
+        batch_size=config.batch_size,
+        num_workers=config.num_workers,
+        seed=config.seed,
+        eval_steps=config.eval_every,
+        save_freq=config.eval_every,
+        use_policy_training_preset=False,
+        optimizer=AdamWConfig(lr=config.lr, weight_decay=config.weight_decay,
+                              grad_clip_norm=config.grad_clip_norm),
+        scheduler=CosineDecayWithWarmupSchedulerConfig(
+            num_warmup_steps=config.warmup_steps, num_decay_steps=config.steps,
+            peak_lr=config.lr, decay_lr=config.lr * config.final_lr_fraction),
+        wandb=WandBConfig(enable=config.wandb, project="so100-course"),
+    )
+
+
+def make_accelerator(config: TrainConfig):
+    """Accelerate picks the device (and DDP under ``accelerate launch``); ``device="cpu"`` forces CPU."""
+    from accelerate import Accelerator
+    from accelerate.utils import DistributedDataParallelKwargs
+
+    return Accelerator(
+        cpu=config.device == "cpu",
+        mixed_precision=config.mixed_precision,
+        step_scheduler_with_optimizer=False,  # LeRobot's scheduler counts optimizer steps itself
+        kwargs_handlers=[DistributedDataParallelKwargs(find_unused_parameters=True)],
+    )
+
+
+# ── Resume ──────────────────────────────────────────────────────────────────────────────────
+
+
+def checkpoints_dir(output_dir: Path) -> Path:
+    return Path(output_dir) / CHECKPOINTS_DIR
+
+
+def check_same_config(config: TrainConfig, output_dir: Path) -> None:
+    """Resuming is only honest with the config that wrote the checkpoints."""
+    saved = json.loads((Path(output_dir) / COURSE_CONFIG_FILE).read_text())
+    current = config.to_json()
+    differing = [name for name in current if name not in RESUME_MAY_CHANGE and saved.get(name) != current[name]]
+    if differing:
+        details = "; ".join(f"{name}: saved {saved.get(name)!r}, now {current[name]!r}" for name in differing)
+        raise ValueError(
+            f"{output_dir} holds a run with a different config ({details}). Use the same settings to "
+            "resume, or choose a new --output-dir for a new run."
+        )
+
+
+def save_progress(checkpoint_dir: Path, stopper: EarlyStopping, train_losses: list) -> None:
+    state = {**asdict(stopper), "train_losses": train_losses}
+    (checkpoint_dir / TRAINING_STATE_DIR / PROGRESS_FILE).write_text(json.dumps(state))
+
+
+def load_progress(checkpoint_dir: Path) -> tuple[EarlyStopping, list[tuple[int, float]]]:
+    state = json.loads((checkpoint_dir / TRAINING_STATE_DIR / PROGRESS_FILE).read_text())
+    train_losses = [tuple(pair) for pair in state.pop("train_losses")]
+    stopper = EarlyStopping(**state)
+    stopper.history = [tuple(pair) for pair in stopper.history]
+    return stopper, train_losses
+
+
+def link(checkpoint_dir: Path, name: str) -> None:
+    """Point ``checkpoints/<name>`` at a step folder (a relative symlink, like LeRobot's ``last``)."""
+    target = checkpoint_dir.parent / name
+    if target.is_symlink():
+        target.unlink()
+    target.symlink_to(checkpoint_dir.name)
+
+
+def prune_checkpoints(folder: Path) -> None:
+    """Keep only the ``best`` and ``last`` step folders: checkpoints with optimizer state are large."""
+    keep = {(folder / name).resolve() for name in (BEST_CHECKPOINT_LINK, LAST_CHECKPOINT_LINK)
+            if (folder / name).exists()}
+    for step_dir in folder.iterdir():
+        if not step_dir.is_symlink() and step_dir.resolve() not in keep:
+            shutil.rmtree(step_dir)
+
+
+# ── Training ────────────────────────────────────────────────────────────────────────────────
+
+
+@torch.no_grad()
+def validation_loss(policy, loader, preprocessor, camera_keys: list[str], accelerator) -> float:
+    """Mean loss on held-out episodes, computed the way ``lerobot-train`` does (eval mode, no grad)."""
+    policy.eval()
+    losses = []
+    with accelerator.autocast():
+        for batch in loader:
+            loss, _ = policy.forward(preprocessor(images_to_float(batch, camera_keys)))
+            losses.append(loss.item())
+    policy.train()
+    mean = torch.tensor(float(np.mean(losses)), device=accelerator.device)
+    return accelerator.reduce(mean, reduction="mean").item()
+
+
+def _tracker(config: TrainConfig, dataset: LeRobotDataset, step: int, accelerator) -> MetricsTracker:
+    meters = {
+        "loss": AverageMeter("loss", ":.3f", reduction="mean"),
+        "grad_norm": AverageMeter("grdn", ":.3f"),
+        "lr": AverageMeter("lr", ":0.1e"),
+        "update_s": AverageMeter("updt_s", ":.3f", reduction="max"),
+        "dataloading_s": AverageMeter("data_s", ":.3f", reduction="max"),
+    }
+    return MetricsTracker(config.batch_size, dataset.num_frames, dataset.num_episodes, meters,
+                          initial_step=step, accelerator=accelerator)
+
+
+class Run:
+    """The state of one training run: the LeRobot objects plus our bookkeeping.
+
+    :func:`train` and :func:`sanity_run` drive it; it is a class only so that the pieces built once
+    (policy, loaders, logger) are not passed around a dozen functions.
+    """
+
+    def __init__(self, config: TrainConfig):
+        self.config = config
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        self.accelerator = make_accelerator(config)
+        set_seed(config.seed, accelerator=self.accelerator)
+        self.is_main = self.accelerator.is_main_process
+        self.ckpt_dir = checkpoints_dir(config.output_dir)
+        self.resuming = (self.ckpt_dir / LAST_CHECKPOINT_LINK).exists()
+        if self.resuming:
+            check_same_config(config, config.output_dir)
+
+        full = load_local_dataset(Path(config.dataset_root), config.repo_id)
+        self.split = load_or_make_split(full, config)
+        check_split(self.split, full, config)
+        self.policy_config = policy_config_for(config, self.accelerator.device.type)
+        select_input_features(self.policy_config, full, config.features)
+        self.camera_keys = full.meta.camera_keys
+        self.lerobot_config = pipeline_config(config, self.policy_config, self.split.train)
+
+        delta_timestamps = resolve_delta_timestamps(self.policy_config, full.meta)
+        self.train_set = episode_dataset(config, self.split.train, delta_timestamps)
+        val_set = spread_subset(episode_dataset(config, self.split.val, delta_timestamps), config.max_val_frames)
+        self.policy = make_policy(self.policy_config, ds_meta=full.meta)
+        self.preprocessor, self.postprocessor = make_pre_post_processors(
+            self.policy_config, dataset_stats=full.meta.stats)
+        self.optimizer, self.scheduler = make_optimizer_and_scheduler(self.lerobot_config, self.policy)
+
+        self.step = 0
+        self.quiet_until = 0  # one gradient-norm warning per evaluation window, not one per step
+        self.stopper = EarlyStopping(patience=config.patience)
+        self.train_losses: list[tuple[int, float]] = []
+        if self.resuming:
+            last = (self.ckpt_dir / LAST_CHECKPOINT_LINK).resolve()
+            self.step, self.optimizer, self.scheduler = load_training_state(last, self.optimizer, self.scheduler)
+            load_model(self.policy, str(last / PRETRAINED_MODEL_DIR / "model.safetensors"))
+            self.stopper, self.train_losses = load_progress(last)
+
+        sampler = EpisodeAwareSampler(
+            self.train_set.meta.episodes["dataset_from_index"], self.train_set.meta.episodes["dataset_to_index"],
+            episode_indices_to_use=self.train_set.episodes,
+            drop_n_last_frames=getattr(self.policy_config, "drop_n_last_frames", 0),
+            shuffle=True, seed=config.seed, absolute_to_relative_idx=self.train_set.absolute_to_relative_idx,
+        )
+        if self.step:
+            sampler.load_state_dict(compute_sampler_state(
+                self.step, len(sampler), config.batch_size, self.accelerator.num_processes))
+        pin = self.accelerator.device.type == "cuda"
+        train_loader = torch.utils.data.DataLoader(
+            self.train_set, batch_size=config.batch_size, sampler=sampler, num_workers=config.num_workers,
+            pin_memory=pin)
+        val_loader = torch.utils.data.DataLoader(
+            val_set, batch_size=config.batch_size, shuffle=False, num_workers=config.num_workers, pin_memory=pin)
+        self.policy, self.optimizer, train_loader, self.scheduler, self.val_loader = self.accelerator.prepare(
+            self.policy, self.optimizer, train_loader, self.scheduler, val_loader)
+        self.batches = endless(train_loader)
+        self.tracker = _tracker(config, self.train_set, self.step, self.accelerator)
+        self.writer = self._make_writer()
+        self.wandb = self._make_wandb()
+
+    def _make_writer(self):
+        if not self.is_main:
+            return None
+        from torch.utils.tensorboard import SummaryWriter
+
+        Path(self.config.output_dir).mkdir(parents=True, exist_ok=True)
+        (Path(self.config.output_dir) / COURSE_CONFIG_FILE).write_text(json.dumps(self.config.to_json(), indent=2))
+        return SummaryWriter(str(Path(self.config.output_dir) / "tensorboard"), purge_step=self.step or None)
+
+    def _make_wandb(self):
+        if not (self.config.wandb and self.is_main):
+            return None
+        from lerobot.common.wandb_utils import WandBLogger
+
+        return WandBLogger(self.lerobot_config)
+
+    def log(self, values: dict[str, float], mode: str = "train") -> None:
+        if self.writer is not None:
+            for name, value in values.items():
+                self.writer.add_scalar(f"{mode}/{name}", value, self.step)
+        if self.wandb is not None:
+            self.wandb.log_dict(values, self.step, mode=mode)
+
+    def train_step(self) -> tuple[float, float, float, float]:
+        """One LeRobot ``update_policy`` step.
+
+        Returns (loss, action loss, grad norm, seconds waiting for data). The *action loss* is what
+        the validation loss measures: for ACT the training loss also holds the VAE's KL term
+        (× ``kl_weight``), which inference does not use, so only ``l1_loss`` compares with validation.
+        """
+        start = time.perf_counter()
+        batch = self.preprocessor(images_to_float(next(self.batches), self.camera_keys))
+        data_s = time.perf_counter() - start
+        self.tracker, outputs = update_policy(self.tracker, self.policy, batch, self.optimizer,
+                                              self.config.grad_clip_norm, accelerator=self.accelerator,
+                                              lr_scheduler=self.scheduler)
+        self.tracker.step()
+        self.step += 1
+        loss, grad_norm = self.tracker.loss.val, self.tracker.grad_norm.val
+        action_loss = float((outputs or {}).get("l1_loss", loss))
+        self.log({"loss": loss, "action_loss": action_loss, "grad_norm": grad_norm, "lr": self.tracker.lr.val})
+        if grad_norm > GRAD_NORM_WARNING and self.is_main and self.step >= self.quiet_until:
+            log.warning("step %d: gradient norm %.1f > %.0f (clipped to %.0f); common early on, but if it "
+                        "persists, lower the lr. (Next warning after %d steps.)", self.step, grad_norm,
+                        GRAD_NORM_WARNING, self.config.grad_clip_norm, self.config.eval_every)
+            self.quiet_until = self.step + self.config.eval_every
+        return loss, action_loss, grad_norm, data_s
+
+    def evaluate_and_checkpoint(self) -> None:
+        """Validation loss, then a LeRobot checkpoint; ``best`` follows the lowest validation loss."""
+        val_loss = validation_loss(self.policy, self.val_loader, self.preprocessor, self.camera_keys,
+                                   self.accelerator)
+        improved = self.stopper.update(self.step, val_loss)
+        self.log({"loss": val_loss}, mode="val")
+        self.checkpoint(is_best=improved)
+
+    def checkpoint(self, is_best: bool = False) -> None:
+        """Write ``checkpoints/<step>`` in LeRobot's layout plus our early-stopping state; link ``last``."""
+        if self.is_main:
+            folder = get_step_checkpoint_dir(Path(self.config.output_dir), self.config.steps, self.step)
+            save_checkpoint(folder, self.step, self.lerobot_config, self.accelerator.unwrap_model(self.policy),
+                            self.optimizer, self.scheduler, self.preprocessor, self.postprocessor,
+                            num_processes=self.accelerator.num_processes, batch_size=self.config.batch_size)
+            save_progress(folder, self.stopper, self.train_losses)
+            update_last_checkpoint(folder)
+            if is_best:
+                link(folder, BEST_CHECKPOINT_LINK)
+            prune_checkpoints(self.ckpt_dir)
+        self.accelerator.wait_for_everyone()
+
+    def result(self, stop_reason: str, wall_s: float, message: str = "") -> TrainResult:
+        best = self.ckpt_dir / BEST_CHECKPOINT_LINK
+        return TrainResult(
+            output_dir=Path(self.config.output_dir), best_checkpoint=best if best.exists() else None,
+            best_step=self.stopper.best_step, best_val_loss=self.stopper.best_loss, final_step=self.step,
+            stop_reason=stop_reason, train_losses=list(self.train_losses), val_losses=list(self.stopper.history),
+            wall_s=wall_s, message=message,
+        )
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.close()
+        self.accelerator.end_training()
+
+
+def nan_message(step: int, config: TrainConfig) -> str:
+    return (f"The loss became NaN/inf at step {step}; training stopped and the last good checkpoint "
+            f"was kept. Lower the learning rate (now {config.lr:g}) or check the dataset for NaNs "
+            "(course_lib.datasets.validate_episodes).")
+
+
+def train(config: TrainConfig, on_step: Callable[[int, float], None] | None = None) -> TrainResult:
+    """Train, validate every ``eval_every`` steps, stop early, and return where the best model is.
+
+    Calling it again with the same config after an interruption resumes from ``checkpoints/last``.
+    ``on_step(step, loss)`` is called after each optimizer step, before any evaluation (the
+    benchmark times steps with it).
+    """
+    run = Run(config)
+    start, stop_reason, message = time.perf_counter(), "finished", ""
+    if run.stopper.should_stop:
+        run.close()
+        return run.result("early_stopping", 0.0)
+    budget = config.steps if config.max_steps_this_run is None else min(config.steps, run.step + config.max_steps_this_run)
+    progress = tqdm(total=config.steps, initial=run.step, desc="train", disable=not run.is_main)
+    while run.step < budget:
+        loss, action_loss, _, _ = run.train_step()
+        if not math.isfinite(loss):
+            stop_reason, message = "nan_loss", nan_message(run.step, config)
+            log.error(message)
+            break
+        run.train_losses.append((run.step, action_loss))
+        progress.update(1)
+        progress.set_postfix(loss=f"{loss:.3f}", best_val=f"{run.stopper.best_loss:.3f}")
+        if on_step is not None:
+            on_step(run.step, loss)
+        if run.step % config.eval_every == 0 or run.step == config.steps:
+            run.evaluate_and_checkpoint()
+            if run.stopper.should_stop:
+                stop_reason = "early_stopping"
+                message = (f"No better validation loss for {config.patience} evaluations; best at step "
+                           f"{run.stopper.best_step}.")
+                break
+    else:
+        if run.step < config.steps:
+            stop_reason = "paused"
+            if run.step % config.eval_every:  # not already saved by the evaluation
+                run.checkpoint()
+    progress.close()
+    run.close()
+    return run.result(stop_reason, time.perf_counter() - start, message)
+
+
+# ── Sanity check before a long run ──────────────────────────────────────────────────────────
+
+
+@dataclass
+class SanityReport:
+    """Three questions worth answering in minutes before spending an hour."""
+
+    first_loss: float
+    last_loss: float
+    loss_falls: bool
+    gradients_finite: bool
+    data_wait_fraction: float
+    """Share of step time spent waiting for data; above ~0.3 the loader is the bottleneck."""
+    steps_per_s: float
+
+    @property
+    def ok(self) -> bool:
+        return self.loss_falls and self.gradients_finite and self.data_wait_fraction < 0.3
+
+
+def sanity_run(config: TrainConfig, steps: int = 200) -> SanityReport:
+    """Train ``steps`` steps in a scratch folder: does the loss fall, are gradients finite, is data fast?
+
+    Nothing is written to ``config.output_dir``: the run goes to ``<output_dir>.sanity`` and is deleted.
+    """
+    scratch = Path(str(config.output_dir) + ".sanity")
+    shutil.rmtree(scratch, ignore_errors=True)
+    run = Run(replace(config, output_dir=scratch, steps=max(steps, 1), warmup_steps=min(config.warmup_steps, steps // 10)))
+    losses, finite, data_s, start = [], True, 0.0, time.perf_counter()
+    try:
+        for _ in range(steps):
+            loss, _, grad_norm, waited = run.train_step()
+            losses.append(loss)
+            finite &= math.isfinite(grad_norm) and math.isfinite(loss)
+            data_s += waited
+    finally:
+        run.close()
+        shutil.rmtree(scratch, ignore_errors=True)
+    total = time.perf_counter() - start
+    window = max(1, len(losses) // 10)
+    first, last = float(np.mean(losses[:window])), float(np.mean(losses[-window:]))
+    return SanityReport(first_loss=first, last_loss=last, loss_falls=last < first, gradients_finite=finite,
+                        data_wait_fraction=data_s / total, steps_per_s=steps / total)
+
+
+# ── Plot ────────────────────────────────────────────────────────────────────────────────────
+
+
+def plot_losses(result: TrainResult):
+    """Train and validation loss against steps, with the best (kept) step and the stop marked."""
+    import matplotlib.pyplot as plt
+
+    figure, axes = plt.subplots(figsize=(7, 4))
+    if result.train_losses:
+        steps, losses = zip(*result.train_losses)
+        axes.plot(steps, losses, alpha=0.5, label="train (action) loss")
+    if result.val_losses:
+        steps, losses = zip(*result.val_losses)
+        axes.plot(steps, losses, "o-", label="validation loss")
+    if result.best_step is not None:
+        axes.axvline(result.best_step, color="green", linestyle="--",
+                     label=f"best (kept) step {result.best_step}")
+    if result.stop_reason == "early_stopping":
+        axes.axvline(result.final_step, color="red", linestyle=":", label=f"early stop at {result.final_step}")
+    axes.set(xlabel="step", ylabel="loss", yscale="log", title=f"Training ({result.stop_reason})")
+    axes.legend()
+    figure.tight_layout()
+    return figure
+
+
+# ── Command line ────────────────────────────────────────────────────────────────────────────
+
+
+def parse_args(argv: list[str] | None = None) -> TrainConfig:
+    parser = argparse.ArgumentParser(description="Train an ACT or Diffusion policy on a local dataset.")
+    parser.add_argument("--dataset-root", type=Path, required=True)
+    parser.add_argument("--output-dir", type=Path, required=True)
+    parser.add_argument("--policy", choices=["act", "diffusion"], default="act")
+    parser.add_argument("--scale", choices=list(TRAIN_SIZES), default="workshop")
+    parser.add_argument("--repo-id")
+    parser.add_argument("--features", nargs="+", help="observation features to use (default: all)")
+    parser.add_argument("--policy-options", type=json.loads, default={},
+                        help='JSON overrides of the policy config, e.g. \'{"dim_model": 64}\'')
+    for name, kind in (("steps", int), ("batch-size", int), ("lr", float), ("warmup-steps", int),
+                       ("grad-clip-norm", float), ("eval-every", int), ("patience", int), ("seed", int),
+                       ("num-workers", int), ("threads", int), ("max-steps-this-run", int), ("device", str),
+                       ("mixed-precision", str)):
+        parser.add_argument(f"--{name}", type=kind)
+    parser.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
+    args = vars(parser.parse_args(argv))
+    fixed = {name: args.pop(name) for name in ("scale", "policy", "dataset_root", "output_dir")}
+    overrides = {name: value for name, value in args.items() if value is not None}
+    if overrides.get("features"):
+        overrides["features"] = tuple(overrides["features"])
+    return preset(fixed["scale"], fixed["policy"], fixed["dataset_root"], fixed["output_dir"], **overrides)
+
+
+def main(argv: list[str] | None = None) -> int:
+    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+    result = train(parse_args(argv))
+    print(f"stop_reason={result.stop_reason} final_step={result.final_step} best_step={result.best_step} "
+          f"best_val_loss={result.best_val_loss:.4f} best_checkpoint={result.best_checkpoint} "
+          f"wall_s={result.wall_s:.0f}")
+    if result.message:
+        print(result.message)
+    return 1 if result.stop_reason == "nan_loss" else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

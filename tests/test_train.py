@@ -1,0 +1,125 @@
+"""Training machinery on a tiny synthetic dataset: checkpoints, best selection, resume, bad input."""
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+import torch
+from dataset_fixtures import make_synthetic_dataset
+
+from course_lib import train as training
+from course_lib.datasets import Split, save_split, split_path
+
+FEATURES = training.CAMERA_FEATURES
+
+
+@pytest.fixture(scope="module")
+def dataset_root(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return make_synthetic_dataset(tmp_path_factory.mktemp("train") / "dataset")
+
+
+def tiny(dataset_root: Path, output_dir: Path, **overrides) -> training.TrainConfig:
+    settings = {"features": FEATURES, "device": "cpu", **overrides}
+    return training.preset("smoke", "act", dataset_root, output_dir, **settings)
+
+
+def test_early_stopping_stops_after_patience_evaluations_without_improvement():
+    stopper = training.EarlyStopping(patience=3)
+    for step, loss in enumerate([1.0, 0.8, 0.9, 0.85], start=1):
+        stopper.update(step * 10, loss)
+        assert not stopper.should_stop
+    stopper.update(50, 0.95)
+    assert stopper.should_stop and stopper.best_step == 20 and stopper.best_loss == 0.8
+
+
+def test_train_writes_lerobot_checkpoints_and_links_the_best(dataset_root, tmp_path):
+    result = training.train(tiny(dataset_root, tmp_path / "run"))
+    assert result.final_step == 4 and result.stop_reason == "finished"
+    assert [step for step, _ in result.val_losses] == [2, 4]
+    best_step, best_loss = min(result.val_losses, key=lambda pair: pair[1])
+    assert result.best_step == best_step and result.best_val_loss == best_loss
+    best = (tmp_path / "run/checkpoints/best").resolve()
+    assert best.name == f"{best_step:06d}"
+    for name in ("config.json", "model.safetensors", "train_config.json", "policy_preprocessor.json"):
+        assert (best / "pretrained_model" / name).is_file(), name
+    assert (best / "training_state/training_step.json").is_file()
+    assert any((tmp_path / "run/tensorboard").iterdir())
+    assert training.plot_losses(result).axes
+
+
+def test_resume_continues_at_the_saved_step_with_the_same_total(dataset_root, tmp_path):
+    config = tiny(dataset_root, tmp_path / "run", steps=6, eval_every=2)
+    first = training.train(training.replace(config, max_steps_this_run=3))
+    assert (first.final_step, first.stop_reason) == (3, "paused")
+    assert (tmp_path / "run/checkpoints/last").resolve().name == "000003"
+    seen = []
+    second = training.train(config, on_step=lambda step, loss: seen.append(step))
+    assert seen == [4, 5, 6] and second.final_step == 6 and second.stop_reason == "finished"
+    assert [step for step, _ in second.val_losses] == [2, 4, 6]
+
+
+def test_resume_with_another_config_names_the_differing_fields(dataset_root, tmp_path):
+    config = tiny(dataset_root, tmp_path / "run", max_steps_this_run=2)
+    training.train(config)
+    with pytest.raises(ValueError, match=r"batch_size: saved 2, now 3; lr: saved 0\.0001, now 0\.001"):
+        training.train(training.replace(config, lr=1e-3, batch_size=3))
+
+
+def test_a_feature_missing_from_the_dataset_is_a_clear_error(dataset_root, tmp_path):
+    config = tiny(dataset_root, tmp_path / "run", features=("observation.state", "observation.images.top"))
+    with pytest.raises(ValueError, match=r"observation\.images\.top.*does not have.*observation\.images\.front"):
+        training.train(config)
+
+
+def test_an_empty_validation_split_is_a_clear_error(dataset_root, tmp_path):
+    root = tmp_path / "copy"
+    shutil.copytree(dataset_root, root)
+    from course_lib.datasets import load_local_dataset
+
+    save_split(Split(train=list(range(6)), val=[], val_fraction=0.1, seed=0), split_path(load_local_dataset(root)))
+    with pytest.raises(ValueError, match="validation split .* has no episodes"):
+        training.train(tiny(root, tmp_path / "run"))
+    with pytest.raises(ValueError, match="min_val_frames"):
+        save_split(Split(train=[0, 1, 2, 3, 4], val=[5], val_fraction=0.1, seed=0), split_path(load_local_dataset(root)))
+        training.train(tiny(root, tmp_path / "run2", min_val_frames=100))
+
+
+def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(dataset_root, tmp_path, monkeypatch):
+    real_update = training.update_policy
+
+    def update_that_breaks_at_step_3(tracker, policy, batch, *args, **kwargs):
+        tracker, outputs = real_update(tracker, policy, batch, *args, **kwargs)
+        if tracker.steps >= 2:  # the third call: steps counts finished steps
+            tracker.loss = math.nan
+        return tracker, outputs
+
+    monkeypatch.setattr(training, "update_policy", update_that_breaks_at_step_3)
+    result = training.train(tiny(dataset_root, tmp_path / "run"))
+    assert result.stop_reason == "nan_loss" and "NaN" in result.message
+    assert (tmp_path / "run/checkpoints/last").resolve().name == "000002"
+    assert result.best_checkpoint is not None
+
+
+def test_sanity_run_reports_finite_gradients_and_data_time(dataset_root, tmp_path):
+    report = training.sanity_run(tiny(dataset_root, tmp_path / "run"), steps=3)
+    assert report.gradients_finite and 0 <= report.data_wait_fraction < 1 and report.steps_per_s > 0
+    assert not (tmp_path / "run.sanity").exists()
+
+
+def test_cli_runs_under_accelerate_launch_on_cpu(dataset_root, tmp_path):
+    launcher = Path(sys.executable).parent / "accelerate"
+    command = [str(launcher), "launch", "--num_processes", "1", "--cpu", "-m", "course_lib.train",
+               "--dataset-root", str(dataset_root), "--output-dir", str(tmp_path / "run"), "--scale", "smoke",
+               "--features", *FEATURES, "--steps", "2", "--eval-every", "2", "--threads", "1"]
+    environment = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    done = subprocess.run(command, capture_output=True, text=True, env=environment, timeout=240)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "final_step=2" in done.stdout
+    assert (tmp_path / "run/checkpoints/best/pretrained_model/model.safetensors").is_file()
+    saved = json.loads((tmp_path / "run" / training.COURSE_CONFIG_FILE).read_text())
+    assert saved["steps"] == 2 and torch.get_num_threads() >= 1
