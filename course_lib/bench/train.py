@@ -1,7 +1,7 @@
 """Benchmark our training loop against ``lerobot-train`` on the same config.
 
-``python -m course_lib.bench train --dataset-root DIR [--policy act] [--scale workshop] [--steps 30]``
-prints ``ours_steps_per_s``, ``lerobot_train_steps_per_s`` and ``ratio`` (ours / lerobot).
+``python -m course_lib.bench train [--dataset-root DIR] [--policy act] [--scale workshop] [--steps 30]``
+(by default the course's single-task dataset of the ``--scale``, recorded first if missing) prints ``ours_steps_per_s``, ``lerobot_train_steps_per_s`` and ``ratio`` (ours / lerobot).
 
 Both runs use the same dataset, train split, policy sizes, batch size, optimizer, scheduler,
 ``num_workers`` and torch threads. Both are timed the same way, by the wall clock between the
@@ -29,7 +29,7 @@ from pathlib import Path
 
 def _parse(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m course_lib.bench train")
-    parser.add_argument("--dataset-root", type=Path, required=True)
+    parser.add_argument("--dataset-root", type=Path, help="default: the course's red-cube dataset of --scale")
     parser.add_argument("--policy", choices=["act", "diffusion"], default="act")
     parser.add_argument("--scale", default="workshop")
     parser.add_argument("--steps", type=int, default=30)
@@ -104,6 +104,11 @@ def main(argv: list[str]) -> int:
     from course_lib.datasets import load_local_dataset
     from course_lib.train import load_or_make_split, preset
 
+    if args.dataset_root is None:
+        from course_lib.config import load_config
+        from course_lib.record import ensure_demonstrations
+
+        args.dataset_root, _ = ensure_demonstrations(replace(load_config(), scale=args.scale), colors=("red",))
     scratch = Path(tempfile.mkdtemp(prefix="bench_train_"))
     try:
         overrides = {"batch_size": args.batch_size} if args.batch_size else {}
