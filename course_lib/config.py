@@ -133,18 +133,23 @@ class CourseConfig:
 
     def ensure_workspace(self) -> Path:
         """Create the workspace folders; fail early, with the fix, if the disk refuses."""
-        try:
-            for folder in (self.datasets_dir, self.checkpoints_dir, self.logs_dir):
-                folder.mkdir(parents=True, exist_ok=True)
-            probe = self.workspace / ".write-test"
-            probe.write_text("ok")
-            probe.unlink()
-        except OSError as error:
-            raise RuntimeError(
-                f"The workspace {self.workspace} is not writable ({error.strerror}). "
-                f"Point COURSE_WORKSPACE at a folder you can write to, with a few GB free."
-            ) from error
+        for folder in (self.datasets_dir, self.checkpoints_dir, self.logs_dir):
+            check_writable(folder)
         return self.workspace
+
+
+def check_writable(folder: Path) -> None:
+    """Create ``folder`` and write a file in it, so a read-only or full disk fails before any work."""
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        probe = folder / ".write-test"
+        probe.write_text("ok")
+        probe.unlink()
+    except OSError as error:
+        raise PermissionError(
+            f"cannot write to {folder} ({error.strerror}). Point COURSE_WORKSPACE at a folder you can "
+            f"write to, with a few GB free."
+        ) from error
 
 
 def load_config() -> CourseConfig:

@@ -163,7 +163,7 @@ def check_disk(config: CourseConfig) -> CheckResult:
 def check_workspace(config: CourseConfig) -> CheckResult:
     try:
         config.ensure_workspace()
-    except RuntimeError as error:
+    except PermissionError as error:
         return CheckResult("Workspace", False, str(error), fix="export COURSE_WORKSPACE=/a/writable/folder")
     return CheckResult("Workspace", True, f"{config.workspace} is writable")
 

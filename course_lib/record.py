@@ -34,7 +34,7 @@ from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_featu
 from lerobot.utils.utils import SuppressProgressBars
 from tqdm.auto import tqdm
 
-from course_lib.config import CourseConfig
+from course_lib.config import CourseConfig, check_writable
 from course_lib.robots import SimCameraConfig, SO100SimRobot, SO100SimRobotConfig
 from course_lib.sim import CUBE_COLORS, ScriptedExpert, task_for
 from course_lib.sim.scene import CUBE_HALF_SIZE
@@ -160,18 +160,6 @@ def encoding_options(config: RecordConfig) -> dict:
             "rgb_encoder": RGBEncoderConfig(vcodec=config.video_codec, preset=preset)}
 
 
-def check_writable(folder: Path) -> None:
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-        probe = folder / ".write-test"
-        probe.write_text("ok")
-        probe.unlink()
-    except OSError as error:
-        raise PermissionError(
-            f"cannot write to {folder} ({error.strerror}): point COURSE_WORKSPACE at a writable folder"
-        ) from error
-
-
 def check_same_features(dataset: LeRobotDataset, features: dict[str, dict]) -> None:
     """Appending frames of another shape would corrupt the dataset: compare before recording."""
     recorded = {key: (tuple(ft["shape"]), ft["dtype"]) for key, ft in dataset.meta.features.items() if key in features}
@@ -224,11 +212,16 @@ def record_episode(robot: SO100SimRobot, dataset: LeRobotDataset, color: str, se
         highest = max(highest, height)
         action = dict(zip(robot.action_features, spoiler.adjust(expert.act(), height).tolist()))
         robot.send_action(action)
-        dataset.add_frame({**build_dataset_frame(dataset.features, observation, OBS_STR),
-                           **build_dataset_frame(dataset.features, action, ACTION), "task": task})
+        add_frame(dataset, observation, action, task)
     if sim.is_success(color):
         return None
     return "missed_grasp" if highest < LIFTED_HEIGHT else "dropped_cube"
+
+
+def add_frame(dataset: LeRobotDataset, observation: dict, action: dict, task: str) -> None:
+    """One dataset frame from the robot's observation and the leader's action, as ``lerobot-record`` builds it."""
+    dataset.add_frame({**build_dataset_frame(dataset.features, observation, OBS_STR),
+                       **build_dataset_frame(dataset.features, action, ACTION), "task": task})
 
 
 def cube_pose_values(robot: SO100SimRobot) -> dict[str, float]:
@@ -460,8 +453,7 @@ class TeleopRecorder:
             observation = robot.get_observation()
             action = self.leader.get_action()
             robot.send_action(action)
-            self.dataset.add_frame({**build_dataset_frame(self.dataset.features, observation, OBS_STR),
-                                    **build_dataset_frame(self.dataset.features, action, ACTION), "task": task})
+            add_frame(self.dataset, observation, action, task)
             self.latest_frame = observation.get(self.config.cameras[0]) if self.config.cameras else None
             time.sleep(max(0.0, period - (time.perf_counter() - tick)))
 

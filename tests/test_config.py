@@ -58,7 +58,7 @@ def test_workspace_folders_are_created(tmp_path, monkeypatch):
 def test_unwritable_workspace_says_how_to_fix(tmp_path):
     blocker = tmp_path / "a-file"
     blocker.write_text("not a folder")
-    with pytest.raises(RuntimeError, match="COURSE_WORKSPACE"):
+    with pytest.raises(PermissionError, match="COURSE_WORKSPACE"):
         CourseConfig(workspace=blocker / "ws").ensure_workspace()
 
 
