@@ -45,6 +45,8 @@ os.environ.setdefault("SVT_LOG", "1")
 
 ENVIRONMENT_STATE = f"{OBS_STR}.environment_state"
 CUBE_POSE_NAMES = ("x", "y", "z", "qw", "qx", "qy", "qz")
+# The order of SO100Sim.cube_poses (and of the env's environment_state): the task's cube first.
+ENVIRONMENT_STATE_NAMES = [f"{role}_cube.{axis}" for role in ("target", "other") for axis in CUBE_POSE_NAMES]
 LIFTED_HEIGHT = 3 * CUBE_HALF_SIZE  # a cube whose centre rose this high was picked up
 DROP_HEIGHT = 0.05  # a spoiled episode lets go here: just after the lift, far from the bin
 PERTURBATIONS = ("nudged_cube", "dropped_cube")
@@ -124,8 +126,8 @@ def dataset_features(robot: SO100SimRobot, privileged_state: bool) -> dict[str, 
         **hw_to_dataset_features(robot.observation_features, OBS_STR),
     }
     if privileged_state:
-        names = [f"{color}_cube.{axis}" for color in CUBE_COLORS for axis in CUBE_POSE_NAMES]
-        features[ENVIRONMENT_STATE] = {"dtype": "float32", "shape": (len(names),), "names": names}
+        features[ENVIRONMENT_STATE] = {"dtype": "float32", "shape": (len(ENVIRONMENT_STATE_NAMES),),
+                                       "names": ENVIRONMENT_STATE_NAMES}
     return features
 
 
@@ -207,7 +209,7 @@ def record_episode(robot: SO100SimRobot, dataset: LeRobotDataset, color: str, se
     for _ in range(expert.n_planned_steps + round(config.settle_s * config.fps)):
         observation = robot.get_observation()
         if config.privileged_state:
-            observation |= cube_pose_values(robot)
+            observation |= cube_pose_values(robot, color)
         height = float(sim.cube_pose(color)[2])
         highest = max(highest, height)
         action = dict(zip(robot.action_features, spoiler.adjust(expert.act(), height).tolist()))
@@ -224,9 +226,9 @@ def add_frame(dataset: LeRobotDataset, observation: dict, action: dict, task: st
                        **build_dataset_frame(dataset.features, action, ACTION), "task": task})
 
 
-def cube_pose_values(robot: SO100SimRobot) -> dict[str, float]:
-    return {f"{color}_cube.{axis}": float(value) for color in CUBE_COLORS
-            for axis, value in zip(CUBE_POSE_NAMES, robot.sim.cube_pose(color))}
+def cube_pose_values(robot: SO100SimRobot, target_color: str) -> dict[str, float]:
+    """The cube poses in the simulated env's ``environment_state`` order: the task's cube first."""
+    return dict(zip(ENVIRONMENT_STATE_NAMES, robot.sim.cube_poses(target_color).tolist()))
 
 
 SNAPSHOT = ".course_save_snapshot"

@@ -78,3 +78,11 @@ def test_registered_with_gymnasium():
     assert observation["pixels"]["front"].shape == (*SMALL, 3)
     assert env.unwrapped.task == "pick the blue cube and place it in the bin"
     env.close()
+
+
+def test_privileged_state_puts_the_task_cube_first():
+    env = SO100PickPlaceEnv(cube_color="blue", cameras=(), privileged_state=True)
+    observation, _ = env.reset(seed=3)
+    sim = env.unwrapped.sim
+    np.testing.assert_allclose(observation["environment_state"][:7], sim.cube_pose("blue"), atol=1e-6)
+    np.testing.assert_allclose(observation["environment_state"][7:], sim.cube_pose("red"), atol=1e-6)

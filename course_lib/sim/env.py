@@ -103,9 +103,7 @@ class SO100PickPlaceEnv(gym.Env):
             "agent_pos": self.sim.joint_positions().astype(np.float32),
         }
         if self.privileged_state:
-            target_first = sorted(CUBE_COLORS, key=lambda color: color != self.cube_color)
-            poses = [self.sim.cube_pose(color) for color in target_first]
-            observation["environment_state"] = np.concatenate(poses).astype(np.float32)
+            observation["environment_state"] = self.sim.cube_poses(self.cube_color).astype(np.float32)
         return observation
 
     def _info(self, success: bool = False) -> dict:
