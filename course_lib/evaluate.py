@@ -12,6 +12,8 @@ at ``start_seed`` (default 10 000), far from the seeds a recorder uses for train
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 from dataclasses import dataclass, field
@@ -104,6 +106,16 @@ def env_config_for(policy, cube_color: str = "red", episode_length: int = 300) -
     )
 
 
+@contextlib.contextmanager
+def per_step_bars_hidden():
+    """LeRobot's rollout draws a progress bar per episode step; in a notebook that is thousands of lines.
+
+    The bars go to stderr, so they are captured for the duration; errors still raise as usual.
+    """
+    with contextlib.redirect_stderr(io.StringIO()):
+        yield
+
+
 def _vector_env(env_config: SO100SimEnvConfig):
     envs = make_env(env_config, n_envs=1)
     return envs, next(iter(next(iter(envs.values())).values()))
@@ -125,7 +137,7 @@ def evaluate(
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_config, policy.config)
     envs, env = _vector_env(env_config)
     try:
-        with torch.no_grad():
+        with torch.no_grad(), per_step_bars_hidden():
             info = eval_policy(env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor,
                                n_episodes=n_episodes, start_seed=start_seed, max_episodes_rendered=n_videos,
                                videos_dir=Path(videos_dir) if videos_dir else None)
@@ -150,7 +162,7 @@ def episode_frames(
     frames: list[np.ndarray] = []
     try:
         policy.reset()
-        with torch.no_grad():
+        with torch.no_grad(), per_step_bars_hidden():
             data = rollout(env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor,
                            seeds=[seed], render_callback=lambda vec_env: frames.append(vec_env.envs[0].render()))
     finally:

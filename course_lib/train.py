@@ -239,6 +239,13 @@ class TrainResult:
     wall_s: float
     message: str = ""
 
+    def __str__(self) -> str:
+        best = "no checkpoint"
+        if self.best_step is not None:
+            best = f"best step {self.best_step} (validation loss {self.best_val_loss:.4f})"
+        return (f"{self.stop_reason} at step {self.final_step} after {self.wall_s / 60:.1f} min; {best}; "
+                f"kept: {self.best_checkpoint}" + (f"\n{self.message}" if self.message else ""))
+
 
 # ── Data ────────────────────────────────────────────────────────────────────────────────────
 
