@@ -21,9 +21,7 @@ from course_lib.config import CourseConfig
 from course_lib.datasets import load_local_dataset
 from course_lib.lerobot_cli import run_lerobot_cli
 from course_lib.record import RecordConfig, lerobot_record_command, record_demonstrations
-
-FPS = 30
-TASK = "pick the red cube and place it in the bin"
+from course_lib.sim import task_for
 
 
 def main(argv: list[str]) -> int:
@@ -35,7 +33,8 @@ def main(argv: list[str]) -> int:
         print(f"fast_record_rtf_480x640={fast.realtime_factor:.2f}", flush=True)
         startup_s = _time_lerobot_record(scratch / "empty", 0, args.episode_time_s)
         wall_s = _time_lerobot_record(scratch / "paced", args.episodes, args.episode_time_s)
-        recorded_s = len(load_local_dataset(scratch / "paced")) / FPS
+        paced = load_local_dataset(scratch / "paced")
+        recorded_s = len(paced) / paced.fps
         print(f"lerobot_record_rtf_480x640={recorded_s / (wall_s - startup_s):.2f}", flush=True)
         print(f"lerobot_record_startup_s={startup_s:.1f}")
         print(f"episodes={args.episodes}")
@@ -43,7 +42,7 @@ def main(argv: list[str]) -> int:
 
 
 def _time_lerobot_record(root: Path, episodes: int, episode_time_s: float) -> float:
-    command = lerobot_record_command(CourseConfig(), root, "local/bench", TASK, episodes,
+    command = lerobot_record_command(CourseConfig(), root, "local/bench", task_for("red"), episodes,
                                      episode_time_s=episode_time_s, reset_time_s=0.5)
     start = time.perf_counter()
     run_lerobot_cli(command, HF_LEROBOT_CALIBRATION=str(root.parent / "calibration"))
