@@ -26,6 +26,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+import av
 import numpy as np
 from lerobot.configs.video import RGBEncoderConfig
 from lerobot.datasets import LeRobotDataset
@@ -40,8 +41,10 @@ from course_lib.sim import CUBE_COLORS, ScriptedExpert, task_for
 from course_lib.sim.scene import CUBE_HALF_SIZE
 from course_lib.sim.units import GRIPPER_INDEX
 
-# The AV1 encoder prints its whole configuration for every video unless told to log errors only.
+# The video encoders print their whole configuration for every video unless told to log errors
+# only: SVT-AV1 reads SVT_LOG; x264 logs through FFmpeg, whose default logger LeRobot restores.
 os.environ.setdefault("SVT_LOG", "1")
+av.logging.set_libav_level(av.logging.ERROR)
 
 ENVIRONMENT_STATE = f"{OBS_STR}.environment_state"
 CUBE_POSE_NAMES = ("x", "y", "z", "qw", "qx", "qy", "qz")

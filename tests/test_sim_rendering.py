@@ -26,3 +26,13 @@ def test_render_failure_names_the_package_and_variable(monkeypatch):
     with pytest.raises(RuntimeError, match="libosmesa6") as error:
         check_renderer()
     assert "MUJOCO_GL" in str(error.value)
+
+
+def test_an_image_larger_than_the_scene_allows_names_the_limit():
+    from course_lib.sim import SO100Sim
+
+    sim = SO100Sim()
+    sim.reset(0)
+    with pytest.raises(ValueError, match=r"960x1280.*largest image this scene renders is 480x640"):
+        sim.render("front", 960, 1280)
+    sim.close()

@@ -3,7 +3,7 @@
 ``python -m course_lib.bench record [--episodes N] [--episode-time-s S]`` prints:
 
 - ``fast_record_rtf_480x640``: seconds of robot time recorded per wall second by
-  :func:`course_lib.record.record_demonstrations` (front + wrist cameras, AV1 video encoding,
+  :func:`course_lib.record.record_demonstrations` (front + wrist cameras, H.264 video encoding,
   the per-episode save included);
 - ``lerobot_record_rtf_480x640``: the same for ``lerobot-record`` with the simulator plugins.
   It paces itself at the dataset's fps, so 1.0 is its ceiling; its start-up cost is measured by a
