@@ -9,3 +9,6 @@ os.environ.setdefault("COURSE_SCALE", "smoke")
 import torch  # noqa: E402  (after the environment is set)
 
 torch.set_num_threads(2)
+
+# The synthetic dataset's fixtures (good_root, good_dataset) are available to every test module.
+pytest_plugins = ["dataset_fixtures"]

@@ -4,16 +4,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from dataset_fixtures import (  # noqa: F401  (good_root and good_dataset are fixtures)
-    FPS,
-    IMAGE_SHAPE,
-    JOINTS,
-    TASKS,
-    good_dataset,
-    good_root,
-    make_synthetic_dataset,
-    so100_features,
-)
+from dataset_fixtures import FPS, IMAGE_SHAPE, JOINTS, TASKS, make_synthetic_dataset, so100_features
 from lerobot.datasets import LeRobotDataset
 
 from course_lib import datasets as ds

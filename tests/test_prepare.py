@@ -6,7 +6,6 @@ import h5py
 import numpy as np
 import pytest
 import torch
-from dataset_fixtures import good_dataset, good_root  # noqa: F401
 from lerobot.datasets import LeRobotDataset
 
 from course_lib import prepare
