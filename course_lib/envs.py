@@ -30,7 +30,7 @@ class SO100SimEnvConfig(EnvConfig):
     observation_height: int = 480
     observation_width: int = 640
     privileged_state: bool = False
-    """Add the cubes' poses as ``observation.environment_state``: a teaching baseline, not a real sensor."""
+    """Add the task cube's pose as ``observation.environment_state``: a teaching baseline, not a real sensor."""
     features: dict[str, PolicyFeature] = field(default_factory=dict)
     features_map: dict[str, str] = field(default_factory=dict)
 
@@ -51,7 +51,7 @@ class SO100SimEnvConfig(EnvConfig):
             self.features[f"pixels/{camera}"] = PolicyFeature(type=FeatureType.VISUAL, shape=shape)
             self.features_map[f"pixels/{camera}"] = f"{OBS_IMAGES}.{camera}"
         if self.privileged_state:
-            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(CUBE_POSE_SIZE * len(CUBE_COLORS),))
+            self.features["environment_state"] = PolicyFeature(type=FeatureType.ENV, shape=(CUBE_POSE_SIZE,))
             self.features_map["environment_state"] = OBS_ENV_STATE
 
     @property

@@ -48,8 +48,10 @@ av.logging.set_libav_level(av.logging.ERROR)
 
 ENVIRONMENT_STATE = f"{OBS_STR}.environment_state"
 CUBE_POSE_NAMES = ("x", "y", "z", "qw", "qx", "qy", "qz")
-# The order of SO100Sim.cube_poses (and of the env's environment_state): the task's cube first.
-ENVIRONMENT_STATE_NAMES = [f"{role}_cube.{axis}" for role in ("target", "other") for axis in CUBE_POSE_NAMES]
+# Only the cube the task names, as in the env's environment_state. The other cube is left out: it
+# never moves in a demonstration, and a constant input, once normalised, turns the smallest change
+# at test time into a huge value.
+ENVIRONMENT_STATE_NAMES = [f"target_cube.{axis}" for axis in CUBE_POSE_NAMES]
 LIFTED_HEIGHT = 3 * CUBE_HALF_SIZE  # a cube whose centre rose this high was picked up
 DROP_HEIGHT = 0.05  # a spoiled episode lets go here: just after the lift, far from the bin
 PERTURBATIONS = ("nudged_cube", "dropped_cube")
@@ -73,7 +75,7 @@ class RecordConfig:
     settle_s: float = 0.5
     """Frames recorded after the expert's plan ends, so the episode shows the arm at rest."""
     privileged_state: bool = False
-    """Also store both cubes' poses as ``observation.environment_state`` (for teaching baselines)."""
+    """Also store the task cube's pose as ``observation.environment_state`` (for teaching baselines)."""
     video_codec: str = "h264"
     """H.264 encodes about twice as fast as LeRobot's default AV1 (``"libsvtav1"``) on a 2-core CPU
     at 480×640, at the cost of larger files; both decode fast for training."""
@@ -230,8 +232,8 @@ def add_frame(dataset: LeRobotDataset, observation: dict, action: dict, task: st
 
 
 def cube_pose_values(robot: SO100SimRobot, target_color: str) -> dict[str, float]:
-    """The cube poses in the simulated env's ``environment_state`` order: the task's cube first."""
-    return dict(zip(ENVIRONMENT_STATE_NAMES, robot.sim.cube_poses(target_color).tolist()))
+    """The task cube's pose, named as in the simulated env's ``environment_state``."""
+    return dict(zip(ENVIRONMENT_STATE_NAMES, robot.sim.cube_pose(target_color).tolist()))
 
 
 SNAPSHOT = ".course_save_snapshot"

@@ -55,6 +55,7 @@ from lerobot.common.train_utils import (
     save_checkpoint,
     update_last_checkpoint,
 )
+from lerobot.configs import FeatureType, NormalizationMode
 from lerobot.configs.default import DatasetConfig, WandBConfig
 from lerobot.configs.train import TrainPipelineConfig
 from lerobot.datasets import EpisodeAwareSampler, LeRobotDataset, compute_sampler_state
@@ -293,6 +294,32 @@ def select_input_features(policy_config, dataset: LeRobotDataset, wanted: tuple[
     policy_config.input_features = {name: available[name] for name in wanted}
 
 
+def check_inputs_vary(policy_config, dataset: LeRobotDataset) -> None:
+    """Refuse a normalised input that never changes in the dataset.
+
+    Normalising divides by the dataset's standard deviation; for a constant value that is ~0, so
+    training sees exactly 0 while the slightest change at test time (a bumped cube, sensor noise)
+    arrives as an input of a million. The policy then behaves arbitrarily.
+    """
+    mapping = policy_config.normalization_mapping
+    inputs = policy_config.input_features or {  # None selected: make_policy will take them all
+        name: feature for name, feature in dataset_to_policy_features(dataset.meta.features).items()
+        if feature.type is not FeatureType.ACTION}
+    for name, feature in inputs.items():
+        if feature.type is FeatureType.VISUAL or mapping.get(feature.type.value) is NormalizationMode.IDENTITY:
+            continue
+        std = np.asarray(dataset.meta.stats[name]["std"], dtype=float)
+        constant = np.flatnonzero(std < 1e-6).tolist()
+        if constant:
+            names = dataset.meta.features[name].get("names") or []
+            labels = [names[i] if i < len(names) else str(i) for i in constant]
+            raise ValueError(
+                f"{name} has values that never change in {dataset.root}: {labels}. Normalised, they "
+                "would turn any change at test time into a huge input. Leave that feature out, or record "
+                "demonstrations in which these values vary."
+            )
+
+
 def episode_dataset(config: TrainConfig, episodes: list[int], delta_timestamps: dict) -> LeRobotDataset:
     return LeRobotDataset(
         config.repo_id or f"local/{Path(config.dataset_root).name}", root=config.dataset_root,
@@ -325,12 +352,27 @@ def endless(loader: torch.utils.data.DataLoader) -> Iterator[dict]:
 
 
 def policy_config_for(config: TrainConfig, device: str):
-    """LeRobot's ``ACTConfig`` / ``DiffusionConfig`` without downloads and without hub pushes."""
-    return make_policy_config(
-        config.policy, device=device, push_to_hub=False, pretrained_backbone_weights=None,
-        **{name: tuple(value) if isinstance(value, list) else value
-           for name, value in config.policy_options.items()},
-    )
+    """LeRobot's ``ACTConfig`` / ``DiffusionConfig`` without downloads and without hub pushes.
+
+    Their presets normalise images, joint state and actions but leave ``environment_state`` raw.
+    Cube positions in metres vary by a few centimetres, and Adam changes each weight by about the
+    learning rate per step, so the policy needs tens of thousands of steps to grow weights large
+    enough to notice them: it learns to ignore the cube (measured: 4 successes in 100). Normalising
+    that feature like the joint state fixes it.
+
+    ACT's preset also trains its ResNet at a tenth of the learning rate (``optimizer_lr_backbone``),
+    which suits fine-tuning ImageNet weights; a backbone that starts from random weights must learn
+    most, so here it gets the same learning rate as the rest of the model.
+    """
+    options = {name: tuple(value) if isinstance(value, list) else value
+               for name, value in config.policy_options.items()}
+    if config.policy == "act":
+        options.setdefault("optimizer_lr_backbone", config.lr)
+    policy_config = make_policy_config(
+        config.policy, device=device, push_to_hub=False, pretrained_backbone_weights=None, **options)
+    mapping = policy_config.normalization_mapping
+    mapping.setdefault(FeatureType.ENV.value, mapping[FeatureType.STATE.value])
+    return policy_config
 
 
 def pipeline_config(config: TrainConfig, policy_config, train_episodes: list[int]) -> TrainPipelineConfig:
@@ -473,6 +515,7 @@ class Run:
         check_split(self.split, full, config)
         self.policy_config = policy_config_for(config, self.accelerator.device.type)
         select_input_features(self.policy_config, full, config.features)
+        check_inputs_vary(self.policy_config, full)
         self.camera_keys = full.meta.camera_keys
         self.lerobot_config = pipeline_config(config, self.policy_config, self.split.train)
 

@@ -24,7 +24,7 @@ def test_observation_layout(env):
         assert observation["pixels"][camera].shape == (*SMALL, 3)
         assert observation["pixels"][camera].dtype == np.uint8
     assert observation["agent_pos"].shape == (6,) and observation["agent_pos"].dtype == np.float32
-    assert observation["environment_state"].shape == (14,)
+    assert observation["environment_state"].shape == (7,)
     assert env.observation_space.contains(observation)
     assert info == {"is_success": False, "clipped_actions": 0}
     assert env.task == "pick the red cube and place it in the bin"
@@ -80,9 +80,8 @@ def test_registered_with_gymnasium():
     env.close()
 
 
-def test_privileged_state_puts_the_task_cube_first():
+def test_privileged_state_is_the_task_cubes_pose():
     env = SO100PickPlaceEnv(cube_color="blue", cameras=(), privileged_state=True)
     observation, _ = env.reset(seed=3)
     sim = env.unwrapped.sim
-    np.testing.assert_allclose(observation["environment_state"][:7], sim.cube_pose("blue"), atol=1e-6)
-    np.testing.assert_allclose(observation["environment_state"][7:], sim.cube_pose("red"), atol=1e-6)
+    np.testing.assert_allclose(observation["environment_state"], sim.cube_pose("blue"), atol=1e-6)

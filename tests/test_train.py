@@ -8,6 +8,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import torch
 from dataset_fixtures import make_synthetic_dataset
@@ -123,3 +124,40 @@ def test_cli_runs_under_accelerate_launch_on_cpu(dataset_root, tmp_path):
     assert (tmp_path / "run/checkpoints/best/pretrained_model/model.safetensors").is_file()
     saved = json.loads((tmp_path / "run" / training.COURSE_CONFIG_FILE).read_text())
     assert saved["steps"] == 2 and torch.get_num_threads() >= 1
+
+
+def test_environment_state_is_normalised_like_the_joint_state(dataset_root, tmp_path):
+    policy_config = training.policy_config_for(tiny(dataset_root, tmp_path / "run"), "cpu")
+    mapping = policy_config.normalization_mapping
+    assert mapping["ENV"] == mapping["STATE"] == training.NormalizationMode.MEAN_STD
+
+
+def test_an_input_that_never_changes_is_refused(tmp_path):
+    from lerobot.datasets import LeRobotDataset
+
+    names = ["target_cube.x", "target_cube.qx"]
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
+        "observation.environment_state": {"dtype": "float32", "shape": (2,), "names": names},
+        "action": {"dtype": "float32", "shape": (2,), "names": ["a", "b"]},
+    }
+    dataset = LeRobotDataset.create("course/constant", fps=30, features=features, root=tmp_path / "d",
+                                    use_videos=False)
+    for episode in range(2):
+        for t in range(5):
+            moving = np.array([t + episode, -t], dtype=np.float32)
+            cube = np.array([0.1 * t + episode, 0.0], dtype=np.float32)  # qx stays 0
+            dataset.add_frame({"observation.state": moving, "action": moving, "task": "hold still",
+                               "observation.environment_state": cube})
+        dataset.save_episode()
+    dataset.finalize()
+    config = tiny(tmp_path / "d", tmp_path / "run", features=training.PRIVILEGED_FEATURES)
+    policy_config = training.policy_config_for(config, "cpu")
+    training.select_input_features(policy_config, dataset, config.features)
+    with pytest.raises(ValueError, match=r"observation\.environment_state.*never change.*\['target_cube\.qx'\]"):
+        training.check_inputs_vary(policy_config, dataset)
+
+
+def test_a_backbone_trained_from_scratch_gets_the_full_learning_rate(dataset_root, tmp_path):
+    config = tiny(dataset_root, tmp_path / "run", lr=3e-4)
+    assert training.policy_config_for(config, "cpu").optimizer_lr_backbone == 3e-4

@@ -50,6 +50,7 @@ def lerobot_train_arguments(config, train_episodes: list[int], steps: int) -> li
         "dataset.root": config.dataset_root, "dataset.episodes": train_episodes,
         "policy.type": config.policy, "policy.device": "cpu", "policy.push_to_hub": False,
         "policy.pretrained_backbone_weights": "null", **{f"policy.{k}": v for k, v in config.policy_options.items()},
+        **_backbone_lr(config),
         "output_dir": config.output_dir, "steps": steps, "batch_size": config.batch_size,
         "num_workers": config.num_workers, "seed": config.seed, "log_freq": 200, "save_checkpoint": False,
         "wandb.enable": False, "use_policy_training_preset": False,
@@ -60,6 +61,15 @@ def lerobot_train_arguments(config, train_episodes: list[int], steps: int) -> li
         "scheduler.decay_lr": config.lr * config.final_lr_fraction,
     }
     return [f"--{name}={_cli_value(value)}" for name, value in arguments.items()]
+
+
+def _backbone_lr(config) -> dict:
+    """ACT's backbone learning rate as ``course_lib.train`` sets it (LeRobot's preset is lr / 10)."""
+    if config.policy != "act":
+        return {}
+    from course_lib.train import policy_config_for
+
+    return {"policy.optimizer_lr_backbone": policy_config_for(config, "cpu").optimizer_lr_backbone}
 
 
 def time_ours(config, warmup: int) -> float:

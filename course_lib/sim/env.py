@@ -2,7 +2,7 @@
 
 The observation and action layout follows what LeRobot's env wrappers expect: ``pixels`` (one
 HWC uint8 image per camera), ``agent_pos`` (joint state), optional ``environment_state``
-(privileged cube poses), joint-position actions in LeRobot units, ``info["is_success"]`` and a
+(the privileged pose of the cube the task names), joint-position actions in LeRobot units, ``info["is_success"]`` and a
 ``task`` attribute with the language instruction.
 """
 
@@ -10,7 +10,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from course_lib.sim.scene import CAMERAS, CUBE_COLORS, SO100Sim, check_color, task_for
+from course_lib.sim.scene import CAMERAS, SO100Sim, check_color, task_for
 from course_lib.sim.units import LOWER_LIMITS, MOTOR_NAMES, UPPER_LIMITS
 
 ENV_ID = "course_lib/SO100PickPlace-v0"
@@ -63,8 +63,7 @@ class SO100PickPlaceEnv(gym.Env):
             "agent_pos": joints,
         }
         if self.privileged_state:
-            n_values = CUBE_POSE_SIZE * len(CUBE_COLORS)
-            observation["environment_state"] = spaces.Box(-np.inf, np.inf, (n_values,), np.float32)
+            observation["environment_state"] = spaces.Box(-np.inf, np.inf, (CUBE_POSE_SIZE,), np.float32)
         return spaces.Dict(observation)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
@@ -103,7 +102,7 @@ class SO100PickPlaceEnv(gym.Env):
             "agent_pos": self.sim.joint_positions().astype(np.float32),
         }
         if self.privileged_state:
-            observation["environment_state"] = self.sim.cube_poses(self.cube_color).astype(np.float32)
+            observation["environment_state"] = self.sim.cube_pose(self.cube_color).astype(np.float32)
         return observation
 
     def _info(self, success: bool = False) -> dict:

@@ -162,16 +162,6 @@ class SO100Sim:
         adr = self.model.joint(f"{color}_cube_joint").qposadr[0]
         return self.data.qpos[adr : adr + 7].copy()
 
-    def cube_poses(self, target_color: str) -> np.ndarray:
-        """Both cubes' poses, the task's cube first: ``[target (7), other (7)]``.
-
-        Ordering by role, not by colour, means a policy trained on this (privileged) state reads the
-        same slots whichever cube the instruction names.
-        """
-        check_color(target_color)
-        target_first = sorted(CUBE_COLORS, key=lambda color: color != target_color)
-        return np.concatenate([self.cube_pose(color) for color in target_first])
-
     def grasp_position(self) -> np.ndarray:
         """World position of the grasp point between the jaws."""
         return self.data.site("grasp").xpos.copy()
