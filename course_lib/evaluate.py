@@ -78,10 +78,20 @@ def resolve_checkpoint(path: Path) -> Path:
     )
 
 
-def load_policy(checkpoint: Path, device: str = "cpu"):
-    """Policy and its saved pre/post-processors (the training statistics travel with the model)."""
+def load_policy(checkpoint: Path, device: str = "cpu", n_action_steps: int | None = None):
+    """Policy and its saved pre/post-processors (the training statistics travel with the model).
+
+    ``n_action_steps`` changes how many actions of each predicted chunk run before the policy looks
+    at the scene again: an inference setting, so a trained policy can be evaluated with several.
+    """
     model_dir = resolve_checkpoint(checkpoint)
     policy_config = PreTrainedConfig.from_pretrained(model_dir)
+    if n_action_steps is not None:
+        horizon = getattr(policy_config, "chunk_size", None) or policy_config.horizon
+        if not 1 <= n_action_steps <= horizon:
+            raise ValueError(f"n_action_steps must be between 1 and the predicted chunk's {horizon} steps, "
+                             f"got {n_action_steps}.")
+        policy_config.n_action_steps = n_action_steps
     policy_config.device = device
     policy_config.pretrained_path = model_dir
     policy = get_policy_class(policy_config.type).from_pretrained(model_dir, config=policy_config)
@@ -130,9 +140,10 @@ def evaluate(
     videos_dir: Path | None = None,
     n_videos: int = 0,
     device: str = "cpu",
+    n_action_steps: int | None = None,
 ) -> EvalResult:
     """Run ``n_episodes`` seeded episodes with LeRobot's ``eval_policy``; optionally save ``n_videos`` mp4s."""
-    policy, preprocessor, postprocessor = load_policy(checkpoint, device)
+    policy, preprocessor, postprocessor = load_policy(checkpoint, device, n_action_steps)
     env_config = env_config_for(policy, cube_color, episode_length)
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_config, policy.config)
     envs, env = _vector_env(env_config)
@@ -170,6 +181,26 @@ def episode_frames(
     return np.stack(frames), bool(data["success"].any())
 
 
+def plot_success_rates(results: dict[str, EvalResult]):
+    """One bar per policy, with its 95 % interval: overlapping intervals mean "not shown to differ"."""
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 0.6 + 0.6 * len(results)))
+    names = list(results)
+    rates = [100 * results[name].success_rate for name in names]
+    lows = [rate - 100 * results[name].interval[0] for name, rate in zip(names, rates)]
+    highs = [100 * results[name].interval[1] - rate for name, rate in zip(names, rates)]
+    ax.barh(names, rates, xerr=[lows, highs], capsize=4, color="tab:blue", alpha=0.7)
+    for row, name in enumerate(names):
+        ax.text(1, row, f"{sum(results[name].successes)}/{len(results[name].successes)}", va="center")
+    ax.set_xlim(0, 100)
+    ax.set_xlabel("success rate, % (bars: 95 % Wilson interval)")
+    ax.invert_yaxis()
+    fig.tight_layout()
+    plt.close(fig)  # shown once, as the cell's value
+    return fig
+
+
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
@@ -181,11 +212,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--videos-dir", type=Path)
     parser.add_argument("--videos", type=int, default=0)
     parser.add_argument("--threads", type=int)
+    parser.add_argument("--n-action-steps", type=int, help="actions run per predicted chunk (default: as trained)")
     args = parser.parse_args(argv)
     if args.threads:
         torch.set_num_threads(args.threads)
     result = evaluate(args.checkpoint, args.episodes, args.start_seed, args.cube_color,
-                      videos_dir=args.videos_dir, n_videos=args.videos)
+                      videos_dir=args.videos_dir, n_videos=args.videos, n_action_steps=args.n_action_steps)
     print(result)
     print(json.dumps({"successes": sum(result.successes), "n": len(result.successes),
                       "success_rate": result.success_rate, "interval": result.interval}))

@@ -262,7 +262,13 @@ def load_or_make_split(dataset: LeRobotDataset, config: TrainConfig) -> Split:
 
 
 def check_split(split: Split, dataset: LeRobotDataset, config: TrainConfig) -> None:
-    """Refuse a validation set that cannot give a meaningful loss (none, or too few frames)."""
+    """Refuse a split of other episodes, or a validation set too small for a meaningful loss."""
+    if sorted(split.train + split.val) != list(range(dataset.num_episodes)):
+        raise ValueError(
+            f"The split in {split_path(dataset)} covers {len(split.train) + len(split.val)} episodes, but the "
+            f"dataset has {dataset.num_episodes} (episodes were added or removed since it was made). Delete "
+            "that file to split the dataset again; runs trained on the old split are not comparable."
+        )
     if not split.val:
         raise ValueError(
             f"The validation split in {split_path(dataset)} has no episodes, so overfitting cannot be "

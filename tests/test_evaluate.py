@@ -4,7 +4,7 @@ import pytest
 from dataset_fixtures import make_synthetic_dataset
 
 from course_lib import train as training
-from course_lib.evaluate import episode_frames, evaluate, wilson_interval
+from course_lib.evaluate import EvalResult, episode_frames, evaluate, load_policy, plot_success_rates, wilson_interval
 
 
 @pytest.mark.parametrize(
@@ -33,3 +33,17 @@ def test_a_tiny_checkpoint_runs_in_the_simulator(tmp_path):
     assert result.interval == wilson_interval(sum(result.successes), 1)
     frames, _ = episode_frames(tmp_path / "run", episode_length=3)
     assert frames.shape[1:] == (96, 128, 3) and len(frames) >= 3
+    policy, _, _ = load_policy(tmp_path / "run", n_action_steps=1)
+    assert policy.config.n_action_steps == 1
+    with pytest.raises(ValueError, match="between 1 and the predicted chunk's 10 steps"):
+        load_policy(tmp_path / "run", n_action_steps=11)
+
+
+def test_success_plot_has_one_bar_per_policy_at_its_rate():
+    def result(successes: int, n: int) -> EvalResult:
+        outcomes = [True] * successes + [False] * (n - successes)
+        return EvalResult(outcomes, list(range(n)), successes / n, wilson_interval(successes, n), 1.0)
+
+    fig = plot_success_rates({"camera": result(3, 10), "privileged": result(9, 10)})
+    bars = fig.axes[0].patches
+    assert [round(bar.get_width()) for bar in bars] == [30, 90]

@@ -14,7 +14,7 @@ import torch
 from dataset_fixtures import make_synthetic_dataset
 
 from course_lib import train as training
-from course_lib.datasets import Split, save_split, split_path
+from course_lib.datasets import Split, load_local_dataset, save_split, split_path
 
 FEATURES = training.CAMERA_FEATURES
 
@@ -80,8 +80,6 @@ def test_a_feature_missing_from_the_dataset_is_a_clear_error(dataset_root, tmp_p
 def test_an_empty_validation_split_is_a_clear_error(dataset_root, tmp_path):
     root = tmp_path / "copy"
     shutil.copytree(dataset_root, root)
-    from course_lib.datasets import load_local_dataset
-
     save_split(Split(train=list(range(6)), val=[], val_fraction=0.1, seed=0), split_path(load_local_dataset(root)))
     with pytest.raises(ValueError, match="validation split .* has no episodes"):
         training.train(tiny(root, tmp_path / "run"))
@@ -161,3 +159,11 @@ def test_an_input_that_never_changes_is_refused(tmp_path):
 def test_a_backbone_trained_from_scratch_gets_the_full_learning_rate(dataset_root, tmp_path):
     config = tiny(dataset_root, tmp_path / "run", lr=3e-4)
     assert training.policy_config_for(config, "cpu").optimizer_lr_backbone == 3e-4
+
+
+def test_a_split_of_other_episodes_is_refused(dataset_root, tmp_path):
+    root = tmp_path / "copy"
+    shutil.copytree(dataset_root, root)
+    save_split(Split(train=[0, 1, 2], val=[3], val_fraction=0.1, seed=0), split_path(load_local_dataset(root)))
+    with pytest.raises(ValueError, match="covers 4 episodes, but the dataset has 6"):
+        training.train(tiny(root, tmp_path / "run"))
