@@ -21,10 +21,21 @@ from __future__ import annotations
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal, get_args
+from typing import Any, Literal, get_args
 
 Scale = Literal["smoke", "workshop", "full"]
 SCALES: tuple[str, ...] = get_args(Scale)
+
+
+@dataclass(frozen=True)
+class TrainSizes:
+    """How long and how big one policy trains at a scale (``Sizes.train[policy]``)."""
+
+    steps: int
+    batch_size: int
+    eval_every: int
+    warmup_steps: int
+    policy_options: dict[str, Any] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -50,21 +61,50 @@ class Sizes:
     """Steps of the quick training run that checks loss, gradients and data speed before the real one."""
     eval_episodes: int
     """Simulated episodes a trained policy is evaluated on in the notebooks (benchmarks use 100)."""
+    train: dict[str, TrainSizes]
+    """Training run and model size per policy type (``"act"``, ``"diffusion"``)."""
 
 
 SIZES: dict[str, Sizes] = {
-    "smoke": Sizes(image_height=96, image_width=128, demo_seconds=1.0, min_free_disk_gb=2,
-                   record_episodes=4, record_height=96, record_width=128,
-                   lerobot_record_episodes=1, lerobot_record_episode_s=2.0,
-                   sanity_steps=3, eval_episodes=1),
-    "workshop": Sizes(image_height=240, image_width=320, demo_seconds=10.0, min_free_disk_gb=10,
-                      record_episodes=50, record_height=96, record_width=128,
-                      lerobot_record_episodes=2, lerobot_record_episode_s=10.0,
-                      sanity_steps=100, eval_episodes=10),
-    "full": Sizes(image_height=480, image_width=640, demo_seconds=10.0, min_free_disk_gb=50,
-                  record_episodes=50, record_height=480, record_width=640,
-                  lerobot_record_episodes=2, lerobot_record_episode_s=10.0,
-                  sanity_steps=200, eval_episodes=100),
+    "smoke": Sizes(
+        image_height=96, image_width=128, demo_seconds=1.0, min_free_disk_gb=2,
+        record_episodes=4, record_height=96, record_width=128,
+        lerobot_record_episodes=1, lerobot_record_episode_s=2.0,
+        sanity_steps=3, eval_episodes=1,
+        # Seconds on a CPU: proves the pipeline runs, learns nothing.
+        train={
+            "act": TrainSizes(steps=4, batch_size=2, eval_every=2, warmup_steps=1, policy_options={
+                "dim_model": 32, "dim_feedforward": 64, "n_heads": 2, "n_encoder_layers": 1,
+                "n_vae_encoder_layers": 1, "latent_dim": 8, "chunk_size": 10, "n_action_steps": 10}),
+            "diffusion": TrainSizes(steps=4, batch_size=2, eval_every=2, warmup_steps=1, policy_options={
+                "down_dims": (16, 32), "diffusion_step_embed_dim": 16, "n_groups": 4, "horizon": 8,
+                "n_action_steps": 4, "num_inference_steps": 2, "crop_shape": None}),
+        }),
+    "workshop": Sizes(
+        image_height=240, image_width=320, demo_seconds=10.0, min_free_disk_gb=10,
+        record_episodes=50, record_height=96, record_width=128,
+        lerobot_record_episodes=2, lerobot_record_episode_s=10.0,
+        sanity_steps=100, eval_episodes=10,
+        # A 2-core laptop CPU, 2 threads: ACT on the front camera (96×128) + joint state runs ≈ 2.1
+        # steps/s (3000 steps ≈ 24 min); state-only inputs (PRIVILEGED_FEATURES) ≈ 3.6 steps/s at batch 32.
+        train={
+            "act": TrainSizes(steps=3000, batch_size=16, eval_every=250, warmup_steps=100, policy_options={
+                "dim_model": 128, "dim_feedforward": 512, "n_heads": 4, "n_encoder_layers": 2,
+                "n_vae_encoder_layers": 2, "chunk_size": 30, "n_action_steps": 15}),
+            "diffusion": TrainSizes(steps=1500, batch_size=16, eval_every=250, warmup_steps=100, policy_options={
+                "down_dims": (64, 128, 256), "diffusion_step_embed_dim": 64, "crop_shape": (84, 112),
+                "num_inference_steps": 10, "noise_scheduler_type": "DDIM"}),
+        }),
+    "full": Sizes(
+        image_height=480, image_width=640, demo_seconds=10.0, min_free_disk_gb=50,
+        record_episodes=50, record_height=480, record_width=640,
+        lerobot_record_episodes=2, lerobot_record_episode_s=10.0,
+        sanity_steps=200, eval_episodes=100,
+        # LeRobot's standard model sizes, for a GPU.
+        train={
+            "act": TrainSizes(steps=100_000, batch_size=8, eval_every=5000, warmup_steps=1000),
+            "diffusion": TrainSizes(steps=200_000, batch_size=64, eval_every=10_000, warmup_steps=500),
+        }),
 }
 
 

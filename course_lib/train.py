@@ -72,6 +72,7 @@ from lerobot.utils.random_utils import set_seed
 from safetensors.torch import load_model
 from tqdm.auto import tqdm
 
+from course_lib.config import SCALES, SIZES
 from course_lib.datasets import Split, load_local_dataset, load_split, save_split, split_episodes, split_path
 
 log = logging.getLogger(__name__)
@@ -88,49 +89,11 @@ RESUME_MAY_CHANGE = ("max_steps_this_run", "num_workers", "threads", "wandb", "d
 # ── Configuration ───────────────────────────────────────────────────────────────────────────
 
 
-@dataclass(frozen=True)
-class TrainSizes:
-    """The numbers a scale changes: run length, batch and model size. Suggested for ``config.Sizes``."""
-
-    steps: int
-    batch_size: int
-    eval_every: int
-    warmup_steps: int
-    policy_options: dict[str, Any] = field(default_factory=dict)
-
-
-TRAIN_SIZES: dict[str, dict[str, TrainSizes]] = {
-    # Seconds on a CPU: proves the pipeline runs, learns nothing.
-    "smoke": {
-        "act": TrainSizes(steps=4, batch_size=2, eval_every=2, warmup_steps=1, policy_options={
-            "dim_model": 32, "dim_feedforward": 64, "n_heads": 2, "n_encoder_layers": 1,
-            "n_vae_encoder_layers": 1, "latent_dim": 8, "chunk_size": 10, "n_action_steps": 10}),
-        "diffusion": TrainSizes(steps=4, batch_size=2, eval_every=2, warmup_steps=1, policy_options={
-            "down_dims": (16, 32), "diffusion_step_embed_dim": 16, "n_groups": 4, "horizon": 8,
-            "n_action_steps": 4, "num_inference_steps": 2, "crop_shape": None}),
-    },
-    # A laptop CPU: measured ≈ 1.5 steps/s with one thread (front camera 96×128 + joint state), so
-    # 3000 steps ≈ 35 min; state-only inputs (PRIVILEGED_FEATURES, batch 32) run ≈ 5 steps/s.
-    "workshop": {
-        "act": TrainSizes(steps=3000, batch_size=16, eval_every=250, warmup_steps=100, policy_options={
-            "dim_model": 128, "dim_feedforward": 512, "n_heads": 4, "n_encoder_layers": 2,
-            "n_vae_encoder_layers": 2, "chunk_size": 30, "n_action_steps": 15}),
-        "diffusion": TrainSizes(steps=1500, batch_size=16, eval_every=250, warmup_steps=100, policy_options={
-            "down_dims": (64, 128, 256), "diffusion_step_embed_dim": 64, "crop_shape": (84, 112),
-            "num_inference_steps": 10, "noise_scheduler_type": "DDIM"}),
-    },
-    # LeRobot's standard model sizes, for a GPU.
-    "full": {
-        "act": TrainSizes(steps=100_000, batch_size=8, eval_every=5000, warmup_steps=1000),
-        "diffusion": TrainSizes(steps=200_000, batch_size=64, eval_every=10_000, warmup_steps=500),
-    },
-}
-
-
 CAMERA_FEATURES = ("observation.state", "observation.images.front")
 """What a real robot has: joint state and a camera. The policy must find the cube in the image."""
 PRIVILEGED_FEATURES = ("observation.state", "observation.environment_state")
-"""Joint state plus the simulator's cube poses: a teaching baseline that isolates learning the motion."""
+"""Joint state plus the pose of the cube the task names (the simulator knows it): a teaching baseline
+that isolates learning the motion from finding the cube."""
 
 
 @dataclass(frozen=True)
@@ -183,9 +146,9 @@ def preset(
     scale: str, policy: PolicyType, dataset_root: Path, output_dir: Path, **overrides: Any
 ) -> TrainConfig:
     """The :class:`TrainConfig` of a course scale (``smoke`` | ``workshop`` | ``full``) for a policy."""
-    if scale not in TRAIN_SIZES:
-        raise ValueError(f"Unknown scale {scale!r}; choose one of {', '.join(TRAIN_SIZES)}.")
-    sizes = TRAIN_SIZES[scale][policy]
+    if scale not in SIZES:
+        raise ValueError(f"Unknown scale {scale!r}; choose one of {', '.join(SCALES)}.")
+    sizes = SIZES[scale].train[policy]
     config = TrainConfig(
         dataset_root=Path(dataset_root), output_dir=Path(output_dir), policy=policy, steps=sizes.steps,
         batch_size=sizes.batch_size, eval_every=sizes.eval_every, warmup_steps=sizes.warmup_steps,
@@ -776,7 +739,7 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
     parser.add_argument("--dataset-root", type=Path, required=True)
     parser.add_argument("--output-dir", type=Path, required=True)
     parser.add_argument("--policy", choices=["act", "diffusion"], default="act")
-    parser.add_argument("--scale", choices=list(TRAIN_SIZES), default="workshop")
+    parser.add_argument("--scale", choices=list(SCALES), default="workshop")
     parser.add_argument("--repo-id")
     parser.add_argument("--features", nargs="+", help="observation features to use (default: all)")
     parser.add_argument("--policy-options", type=json.loads, default={},
