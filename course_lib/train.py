@@ -53,7 +53,6 @@ from lerobot.common.train_utils import (
     get_step_checkpoint_dir,
     load_training_state,
     save_checkpoint,
-    update_last_checkpoint,
 )
 from lerobot.configs import FeatureType, NormalizationMode
 from lerobot.configs.default import DatasetConfig, WandBConfig
@@ -415,11 +414,17 @@ def load_progress(checkpoint_dir: Path) -> tuple[EarlyStopping, list[tuple[int, 
 
 
 def link(checkpoint_dir: Path, name: str) -> None:
-    """Point ``checkpoints/<name>`` at a step folder (a relative symlink, like LeRobot's ``last``)."""
-    target = checkpoint_dir.parent / name
-    if target.is_symlink():
-        target.unlink()
-    target.symlink_to(checkpoint_dir.name)
+    """Point ``checkpoints/<name>`` at a step folder with a relative symlink, like LeRobot's ``last``.
+
+    The new link is made beside the old one and renamed over it, so a kill at any moment leaves
+    either the old link or the new one, never none (LeRobot's ``update_last_checkpoint`` deletes
+    first, and a run killed in between would start again from step 0).
+    """
+    staged = checkpoint_dir.parent / f".{name}.new"
+    if staged.is_symlink():
+        staged.unlink()
+    staged.symlink_to(checkpoint_dir.name)
+    staged.replace(checkpoint_dir.parent / name)
 
 
 def prune_checkpoints(folder: Path) -> None:
@@ -592,7 +597,7 @@ class Run:
                             self.optimizer, self.scheduler, self.preprocessor, self.postprocessor,
                             num_processes=self.accelerator.num_processes, batch_size=self.config.batch_size)
             save_progress(folder, self.stopper, self.train_losses)
-            update_last_checkpoint(folder)
+            link(folder, LAST_CHECKPOINT_LINK)
             if is_best:
                 link(folder, BEST_CHECKPOINT_LINK)
             prune_checkpoints(self.ckpt_dir)

@@ -4,8 +4,10 @@ import json
 import math
 import os
 import shutil
+import signal
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -62,6 +64,29 @@ def test_resume_continues_at_the_saved_step_with_the_same_total(dataset_root, tm
     second = training.train(config, on_step=lambda step, loss: seen.append(step))
     assert seen == [4, 5, 6] and second.final_step == 6 and second.stop_reason == "finished"
     assert [step for step, _ in second.val_losses] == [2, 4, 6]
+
+
+def test_a_killed_run_resumes_from_its_last_checkpoint_with_the_same_total(dataset_root, tmp_path):
+    run_dir = tmp_path / "run"
+    argv = ["--dataset-root", str(dataset_root), "--output-dir", str(run_dir), "--scale", "smoke",
+            "--features", *FEATURES, "--steps", "30", "--eval-every", "5", "--patience", "1000",
+            "--threads", "1", "--device", "cpu"]
+    environment = {**os.environ, "HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1"}
+    trainer = subprocess.Popen([sys.executable, "-m", "course_lib.train", *argv], env=environment,
+                               stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    last = run_dir / "checkpoints" / "last"
+    deadline = time.monotonic() + 240
+    while not (last.exists() and int(last.resolve().name) >= 10) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    trainer.send_signal(signal.SIGKILL)
+    trainer.wait()
+    killed_at = int(last.resolve().name)
+    assert 10 <= killed_at < 30, "the run must be killed part way"
+    seen = []
+    resumed = training.train(training.parse_args(argv), on_step=lambda step, loss: seen.append(step))
+    assert seen == list(range(killed_at + 1, 31))
+    assert resumed.final_step == 30 and resumed.stop_reason == "finished"
+    assert [step for step, _ in resumed.val_losses] == list(range(5, 31, 5))
 
 
 def test_resume_with_another_config_names_the_differing_fields(dataset_root, tmp_path):
