@@ -51,6 +51,9 @@ class Sizes:
     """Free space the doctor asks for: datasets with video and checkpoints grow with the scale."""
     record_episodes: int
     """Demonstrations in the course dataset (fast recorder), half per cube colour."""
+    single_task_episodes: int
+    """Demonstrations in the red-cube dataset notebook 04 trains on. Measured at workshop scale: ACT from the
+    camera reached 21/100 with 50 of them and 70/100 with 200, for the same 24 minutes of training."""
     record_height: int
     """Camera resolution of the course dataset: small on CPU, where training cost grows with pixels."""
     record_width: int
@@ -68,7 +71,7 @@ class Sizes:
 SIZES: dict[str, Sizes] = {
     "smoke": Sizes(
         image_height=96, image_width=128, demo_seconds=1.0, min_free_disk_gb=2,
-        record_episodes=4, record_height=96, record_width=128,
+        record_episodes=4, single_task_episodes=4, record_height=96, record_width=128,
         lerobot_record_episodes=1, lerobot_record_episode_s=2.0,
         sanity_steps=3, eval_episodes=1,
         # Seconds on a CPU: proves the pipeline runs, learns nothing.
@@ -82,7 +85,7 @@ SIZES: dict[str, Sizes] = {
         }),
     "workshop": Sizes(
         image_height=240, image_width=320, demo_seconds=10.0, min_free_disk_gb=10,
-        record_episodes=50, record_height=96, record_width=128,
+        record_episodes=50, single_task_episodes=200, record_height=96, record_width=128,
         lerobot_record_episodes=2, lerobot_record_episode_s=10.0,
         sanity_steps=100, eval_episodes=10,
         # A 2-core laptop CPU, 2 threads: ACT on the front camera (96×128) + joint state runs ≈ 2.1
@@ -97,7 +100,7 @@ SIZES: dict[str, Sizes] = {
         }),
     "full": Sizes(
         image_height=480, image_width=640, demo_seconds=10.0, min_free_disk_gb=50,
-        record_episodes=50, record_height=480, record_width=640,
+        record_episodes=50, single_task_episodes=50, record_height=480, record_width=640,
         lerobot_record_episodes=2, lerobot_record_episode_s=10.0,
         sanity_steps=200, eval_episodes=100,
         # LeRobot's standard model sizes, for a GPU.

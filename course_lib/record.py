@@ -351,13 +351,16 @@ def course_record_config(course: CourseConfig, colors: tuple[str, ...] = CUBE_CO
 
     With both colours it holds two tasks (the language-conditioned policies of later notebooks
     need that); with one colour it is the single-task dataset the baselines of notebook 04 train
-    on. The poses are something no real robot records; only the teaching baseline uses them.
+    on, with ``single_task_episodes`` of them. The poses are something no real robot records; only
+    the teaching baseline uses them.
     """
     sizes = course.sizes
-    task = "pick_place" if set(colors) == set(CUBE_COLORS) else "pick_" + "_".join(colors)
+    both_tasks = set(colors) == set(CUBE_COLORS)
+    task = "pick_place" if both_tasks else "pick_" + "_".join(colors)
     name = f"so100_sim_{task}_{course.scale}"  # one dataset per scale: their image sizes differ
     return RecordConfig(root=course.datasets_dir / name, repo_id=f"local/{name}", colors=tuple(colors),
-                        num_episodes=sizes.record_episodes, image_height=sizes.record_height,
+                        num_episodes=sizes.record_episodes if both_tasks else sizes.single_task_episodes,
+                        image_height=sizes.record_height,
                         image_width=sizes.record_width, seed=course.seed, privileged_state=True)
 
 

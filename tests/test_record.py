@@ -160,6 +160,17 @@ def test_ensure_demonstrations_records_only_what_is_missing(tmp_path):
     assert second is None  # nothing to do: the dataset is complete
 
 
+
+def test_the_single_task_dataset_has_its_own_size():
+    from course_lib.config import CourseConfig
+    from course_lib.record import course_record_config
+
+    course = CourseConfig(scale="workshop")
+    both, red = course_record_config(course), course_record_config(course, colors=("red",))
+    assert both.num_episodes == course.sizes.record_episodes and both.colors == ("red", "blue")
+    assert red.num_episodes == course.sizes.single_task_episodes and red.root.name == "so100_sim_pick_red_workshop"
+
+
 RECORD_FOREVER = """
 import sys
 from course_lib.record import RecordConfig, record_demonstrations
