@@ -160,7 +160,6 @@ def test_ensure_demonstrations_records_only_what_is_missing(tmp_path):
     assert second is None  # nothing to do: the dataset is complete
 
 
-
 def test_the_single_task_dataset_has_its_own_size():
     from course_lib.config import CourseConfig
     from course_lib.record import course_record_config
