@@ -360,8 +360,8 @@ def course_record_config(course: CourseConfig, colors: tuple[str, ...] = CUBE_CO
     name = f"so100_sim_{task}_{course.scale}"  # one dataset per scale: their image sizes differ
     return RecordConfig(root=course.datasets_dir / name, repo_id=f"local/{name}", colors=tuple(colors),
                         num_episodes=sizes.record_episodes if both_tasks else sizes.single_task_episodes,
-                        image_height=sizes.record_height,
-                        image_width=sizes.record_width, seed=course.seed, privileged_state=True)
+                        image_height=sizes.record_height, image_width=sizes.record_width, seed=course.seed,
+                        privileged_state=True)
 
 
 def ensure_demonstrations(course: CourseConfig, colors: tuple[str, ...] = CUBE_COLORS,
