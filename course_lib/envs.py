@@ -68,6 +68,7 @@ class SO100SimEnvConfig(EnvConfig):
             "cube_color": self.cube_color,
             "cameras": tuple(self.cameras),
             "image_size": (self.observation_height, self.observation_width),
-            "max_episode_steps": self.episode_length,
+            "max_episode_steps": self.episode_length,  # for gymnasium's TimeLimit wrapper
+            "episode_length": self.episode_length,  # for the env's own truncation
             "privileged_state": self.privileged_state,
         }

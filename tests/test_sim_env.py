@@ -5,6 +5,7 @@ import numpy as np
 import pytest
 
 from course_lib.sim import ENV_ID, SO100PickPlaceEnv, register_env
+from course_lib.sim.env import LEROBOT_RESET_OPTIONS
 from course_lib.sim.scene import HOME_POSE
 
 SMALL = (96, 128)
@@ -57,7 +58,7 @@ def test_clipped_actions_accumulate_over_the_episode(env):
 
 
 def test_truncates_at_the_time_limit():
-    env = SO100PickPlaceEnv(image_size=SMALL, max_episode_steps=3)
+    env = SO100PickPlaceEnv(image_size=SMALL, episode_length=3)
     env.reset(seed=0)
     flags = [env.step(HOME_POSE)[2:4] for _ in range(3)]
     assert flags == [(False, False), (False, False), (False, True)]
@@ -66,7 +67,7 @@ def test_truncates_at_the_time_limit():
 
 def test_unknown_color_or_camera_raise():
     with pytest.raises(ValueError, match="red, blue"):
-        SO100PickPlaceEnv(cube_color="green")
+        SO100PickPlaceEnv(cube_color="ultraviolet")
     with pytest.raises(ValueError, match="front, wrist"):
         SO100PickPlaceEnv(cameras=("side",))
 
@@ -85,3 +86,55 @@ def test_privileged_state_is_the_task_cubes_pose():
     observation, _ = env.reset(seed=3)
     sim = env.unwrapped.sim
     np.testing.assert_allclose(observation["environment_state"], sim.cube_pose("blue"), atol=1e-6)
+
+
+def test_task_description_is_found_the_way_an_async_worker_looks_for_it():
+    # AsyncVectorEnv workers answer ``call(name)`` with ``get_wrapper_attr`` on the gym.make'd env.
+    env = gym.make(ENV_ID, cube_color="blue", image_size=SMALL, max_episode_steps=5)
+    assert env.get_wrapper_attr("task_description") == "pick the blue cube and place it in the bin"
+    env.close()
+
+
+def test_lerobot_rollout_option_is_accepted():
+    from lerobot.envs.utils import NEW_ROLLOUT_OPTION
+
+    assert NEW_ROLLOUT_OPTION in LEROBOT_RESET_OPTIONS
+    env = SO100PickPlaceEnv(cameras=())
+    env.reset(seed=0, options={NEW_ROLLOUT_OPTION: True, "cube_color": "blue"})
+    assert env.cube_color == "blue"
+
+
+@pytest.mark.parametrize(
+    ("options", "message"),
+    [
+        ({"cube_xy": (0.6, 0.0)}, r"outside the reachable region.*0\.09 to 0\.23 m"),  # off the table
+        ({"cube_xy": (0.17, -0.15)}, r"at least 0\.095 m along x or y from the bin"),  # against the bin
+        ({"cube_xy": (np.nan, 0.1)}, "two finite numbers"),
+        ({"cube_xy": (0.15, 0.1, 0.0)}, "two finite numbers"),
+        ({"cube_color": "ultraviolet"}, "unknown cube color .ultraviolet.; valid colors: red, blue"),
+        ({"cube_colour": "blue"}, r"unknown reset options \['cube_colour'\]; valid options: cube_color, cube_xy"),
+    ],
+)
+def test_a_refused_reset_changes_nothing(options, message, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # MuJoCo would write MUJOCO_LOG.TXT here on a NaN position
+    untouched, env = SO100PickPlaceEnv(cameras=()), SO100PickPlaceEnv(cameras=())
+    for e in (untouched, env):
+        e.reset(seed=5)
+    with pytest.raises(ValueError, match=message):
+        env.reset(options=options)
+    assert env.cube_color == "red"
+    env.step(HOME_POSE)  # still usable
+    np.testing.assert_array_equal(env.reset()[0]["agent_pos"], untouched.reset()[0]["agent_pos"])
+    np.testing.assert_array_equal(env.sim.cube_pose("red"), untouched.sim.cube_pose("red"))
+    assert list(tmp_path.iterdir()) == []
+
+
+def test_the_env_config_episode_length_reaches_the_env():
+    # gym.make keeps max_episode_steps for its TimeLimit wrapper; the env must truncate at the same
+    # step, not at its own default of 300 (``--env.episode_length=400`` used to stop at 300).
+    from course_lib.envs import SO100SimEnvConfig
+
+    config = SO100SimEnvConfig(episode_length=400, observation_height=SMALL[0], observation_width=SMALL[1])
+    env = gym.make(ENV_ID, **config.gym_kwargs)
+    assert env.unwrapped.episode_length == 400 and env.spec.max_episode_steps == 400
+    env.close()

@@ -37,7 +37,7 @@ def test_expert_commands_are_smooth(sim):
 def test_expert_runs_through_the_env():
     env = SO100PickPlaceEnv(image_size=(96, 128))
     success, steps = run_expert_episode(env, seed=1, color="blue")
-    assert success and steps < env.max_episode_steps
+    assert success and steps < env.episode_length
     assert env.task == "pick the blue cube and place it in the bin"
     env.close()
 

@@ -32,9 +32,38 @@ def test_cubes_start_reachable_apart_and_outside_the_bin(sim):
         assert not any(sim.is_success(c) for c in CUBE_COLORS)
 
 
+def test_a_seed_lays_out_the_same_scene_as_it_always_has(sim):
+    # Recorded before reset validation was added: datasets and evaluations are keyed by these seeds.
+    sim.reset(seed=7)
+    np.testing.assert_allclose(sim.cube_pose("red")[:2], [0.08724977103734743, 0.16879500691021498])
+    np.testing.assert_allclose(sim.cube_pose("blue")[:2], [0.1332145417407954, -0.021051555295711653])
+    sim.reset(seed=1, cube_color="blue", cube_xy=(0.15, 0.1))
+    np.testing.assert_allclose(sim.cube_pose("red")[:2], [0.19932172639310244, -0.10465000230805123])
+
+
 def test_cube_xy_pins_the_chosen_cube(sim):
     sim.reset(seed=1, cube_color="blue", cube_xy=(0.15, 0.1))
     np.testing.assert_allclose(sim.cube_pose("blue")[:3], [0.15, 0.1, CUBE_HALF_SIZE])
+
+
+@pytest.mark.parametrize(
+    ("cube_xy", "message"),
+    [
+        ((0.6, 0.0), r"0\.600 m from the shoulder-pan axis.*use a point 0\.09 to 0\.23 m"),
+        ((0.05, 0.0), "outside the reachable region"),  # under the arm's base
+        ((-0.15, 0.0), r"at 180\.0 degrees.*-45 to 75 degrees"),  # behind the arm
+        ((0.17, -0.15), r"0\.227 m .* -41\.4 degrees.*from the bin centre \(0\.09, -0\.16\)"),  # at the bin
+        ((np.inf, 0.1), "two finite numbers"),
+        ((0.15,), "two finite numbers"),
+        ("near", "two finite numbers"),
+    ],
+)
+def test_unreachable_or_malformed_cube_xy_is_refused_before_the_scene_changes(sim, cube_xy, message):
+    sim.reset(seed=2)
+    before = sim.data.qpos.copy()
+    with pytest.raises(ValueError, match=message):
+        sim.reset(seed=3, cube_xy=cube_xy)
+    np.testing.assert_array_equal(sim.data.qpos, before)
 
 
 def test_out_of_range_actions_are_clipped_and_counted(sim):
@@ -63,9 +92,9 @@ def test_wrong_action_shape_raises(sim):
 
 def test_unknown_color_and_camera_list_the_valid_ones(sim):
     with pytest.raises(ValueError, match="red, blue"):
-        sim.cube_pose("green")
+        sim.cube_pose("ultraviolet")
     with pytest.raises(ValueError, match="red, blue"):
-        sim.reset(seed=0, cube_color="green")
+        sim.reset(seed=0, cube_color="ultraviolet")
     with pytest.raises(ValueError, match="front, wrist"):
         sim.render("top")
 

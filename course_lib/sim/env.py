@@ -2,19 +2,24 @@
 
 The observation and action layout follows what LeRobot's env wrappers expect: ``pixels`` (one
 HWC uint8 image per camera), ``agent_pos`` (joint state), optional ``environment_state``
-(the privileged pose of the cube the task names), joint-position actions in LeRobot units, ``info["is_success"]`` and a
-``task`` attribute with the language instruction.
+(the privileged pose of the cube the task names), joint-position actions in LeRobot units,
+``info["is_success"]`` and ``task`` / ``task_description`` attributes with the language instruction.
 """
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from course_lib.sim.scene import CAMERAS, SO100Sim, check_color, task_for
+from course_lib.sim.scene import CAMERAS, SO100Sim, check_color, check_cube_xy, task_for
 from course_lib.sim.units import LOWER_LIMITS, MOTOR_NAMES, UPPER_LIMITS
 
 ENV_ID = "course_lib/SO100PickPlace-v0"
 CUBE_POSE_SIZE = 7  # xyz + quaternion (w, x, y, z)
+RESET_OPTIONS = ("cube_color", "cube_xy")
+# LeRobot's rollout passes ``{NEW_ROLLOUT_OPTION: True}`` (lerobot.envs.utils) to every reset, for its
+# own wrapper; it means nothing to the scene, so it is accepted and ignored. Kept as a string here so
+# the simulator does not import LeRobot (and torch); a test checks it still matches.
+LEROBOT_RESET_OPTIONS = ("lerobot_new_rollout",)
 
 
 class SO100PickPlaceEnv(gym.Env):
@@ -27,7 +32,7 @@ class SO100PickPlaceEnv(gym.Env):
         cube_color: str = "red",
         cameras: tuple[str, ...] = ("front",),
         image_size: tuple[int, int] = (480, 640),
-        max_episode_steps: int = 300,
+        episode_length: int = 300,
         privileged_state: bool = False,
         render_mode: str = "rgb_array",
     ):
@@ -39,7 +44,9 @@ class SO100PickPlaceEnv(gym.Env):
         self.cube_color = cube_color
         self.cameras = tuple(cameras)
         self.image_size = tuple(image_size)
-        self.max_episode_steps = max_episode_steps
+        # Not called ``max_episode_steps``: ``gym.make`` keeps that name for its own ``TimeLimit``
+        # wrapper and never passes it on, so the env would silently keep its default.
+        self.episode_length = episode_length
         self.privileged_state = privileged_state
         self.render_mode = render_mode
         self.observation_space = self._make_observation_space()
@@ -54,6 +61,16 @@ class SO100PickPlaceEnv(gym.Env):
         """The language instruction, e.g. ``"pick the red cube and place it in the bin"``."""
         return task_for(self.cube_color)
 
+    @property
+    def task_description(self) -> str:
+        """The same instruction under the name LeRobot's evaluation asks for first.
+
+        ``lerobot-eval`` calls ``env.call("task_description")`` and only falls back to ``task`` on
+        an error; in an ``AsyncVectorEnv`` that error shuts the worker process down, so the
+        fallback then fails too. Answering the first question keeps the workers alive.
+        """
+        return self.task
+
     def _make_observation_space(self) -> spaces.Dict:
         height, width = self.image_size
         image = spaces.Box(0, 255, (height, width, 3), dtype=np.uint8)
@@ -67,25 +84,44 @@ class SO100PickPlaceEnv(gym.Env):
         return spaces.Dict(observation)
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        """Start an episode. ``options`` may set ``cube_color`` and pin the cube with ``cube_xy``."""
+        """Start an episode. ``options`` may set ``cube_color`` and pin the cube with ``cube_xy``.
+
+        The options are checked before anything changes, so a refused reset leaves the env (and
+        its random generator) exactly as it was.
+        """
+        cube_color, cube_xy = self._checked_options(options or {})
         super().reset(seed=seed)
-        options = options or {}
-        self.cube_color = options.get("cube_color", self.cube_color)
-        check_color(self.cube_color)
         # A given seed lays out the same scene as ``SO100Sim.reset(seed)``; without one, the next
         # layout comes from gymnasium's generator, so unseeded resets continue the seeded sequence.
         scene_seed = seed if seed is not None else int(self.np_random.integers(2**31))
-        self.sim.reset(scene_seed, cube_color=self.cube_color, cube_xy=options.get("cube_xy"))
+        self.sim.reset(scene_seed, cube_color=cube_color, cube_xy=cube_xy)
+        self.cube_color = cube_color
         self._steps = 0
         self._clipped_actions = 0
         return self._observation(), self._info()
+
+    def _checked_options(self, options: dict) -> tuple[str, np.ndarray | None]:
+        """The episode's cube colour and pinned position, or a ValueError naming what is wrong.
+
+        Unknown keys are refused because a misspelt one (``cube_colour``) would otherwise be
+        ignored silently and the episode run with the default.
+        """
+        unknown = sorted(set(options) - set(RESET_OPTIONS) - set(LEROBOT_RESET_OPTIONS))
+        if unknown:
+            raise ValueError(f"unknown reset options {unknown}; valid options: {', '.join(RESET_OPTIONS)}")
+        cube_color = options.get("cube_color", self.cube_color)
+        check_color(cube_color)
+        cube_xy = options.get("cube_xy")
+        if cube_xy is not None:
+            cube_xy = check_cube_xy(cube_xy, self.sim.bin_center()[:2])
+        return cube_color, cube_xy
 
     def step(self, action: np.ndarray):
         self._clipped_actions += self.sim.apply_action(action)
         self.sim.advance(self.sim.control_dt)
         self._steps += 1
         success = self.sim.is_success(self.cube_color)
-        truncated = not success and self._steps >= self.max_episode_steps
+        truncated = not success and self._steps >= self.episode_length
         reward = 1.0 if success else 0.0
         return self._observation(), reward, success, truncated, self._info(success)
 

@@ -37,6 +37,48 @@ def check_color(color: str) -> None:
         raise ValueError(f"unknown cube color {color!r}; valid colors: {', '.join(CUBE_COLORS)}")
 
 
+def clear_of_bin(xy: np.ndarray, bin_xy: np.ndarray) -> bool:
+    """Whether a cube at ``xy`` is far enough from the bin for the open jaws to clear its walls."""
+    return bool(np.any(np.abs(xy - bin_xy) >= BIN_CLEARANCE))
+
+
+def reachable_region(bin_xy: np.ndarray) -> str:
+    """Where a cube may be placed, in words, for error messages."""
+    (r_lo, r_hi), (az_lo, az_hi) = CUBE_RADIUS_RANGE, np.rad2deg(CUBE_AZIMUTH_RANGE)
+    return (
+        f"{r_lo:g} to {r_hi:g} m from the shoulder-pan axis at (0, 0), at {az_lo:g} to {az_hi:g} degrees "
+        f"from +x (counter-clockwise), and at least {BIN_CLEARANCE:g} m along x or y from the bin "
+        f"centre ({bin_xy[0]:g}, {bin_xy[1]:g})"
+    )
+
+
+def check_cube_xy(cube_xy, bin_xy: np.ndarray) -> np.ndarray:
+    """Return ``cube_xy`` as an array if a top-down grasp can reach it; else raise, naming the region.
+
+    An off-table cube falls forever and a NaN one makes MuJoCo reset itself (and write
+    ``MUJOCO_LOG.TXT``), so a bad position is refused before it reaches the simulation.
+    """
+    try:
+        xy = np.asarray(cube_xy, dtype=float)
+    except (TypeError, ValueError):
+        xy = None
+    if xy is None or xy.shape != (2,) or not np.all(np.isfinite(xy)):
+        raise ValueError(f"cube_xy must be two finite numbers (x, y) in metres, got {cube_xy!r}")
+    radius, azimuth = np.hypot(*xy), np.arctan2(xy[1], xy[0])
+    reachable = (
+        CUBE_RADIUS_RANGE[0] <= radius <= CUBE_RADIUS_RANGE[1]
+        and CUBE_AZIMUTH_RANGE[0] <= azimuth <= CUBE_AZIMUTH_RANGE[1]
+        and clear_of_bin(xy, bin_xy)
+    )
+    if not reachable:
+        raise ValueError(
+            f"cube_xy {tuple(xy.tolist())} is outside the reachable region (it lies {radius:.3f} m from the "
+            f"shoulder-pan axis, at {np.rad2deg(azimuth):.1f} degrees): use a point "
+            f"{reachable_region(bin_xy)}"
+        )
+    return xy
+
+
 class SO100Sim:
     """Owns the MuJoCo model and state; every joint value in or out is in LeRobot units."""
 
@@ -63,16 +105,19 @@ class SO100Sim:
     ) -> None:
         """Put the arm at ``HOME_POSE`` and both cubes at random, separate, reachable spots.
 
-        ``cube_xy`` pins the ``cube_color`` cube's position (the other cube stays random).
+        ``cube_xy`` pins the ``cube_color`` cube's position (the other cube stays random); both
+        arguments are checked before anything changes, so a refused reset leaves the scene as it was.
         """
         check_color(cube_color)
+        if cube_xy is not None:
+            cube_xy = check_cube_xy(cube_xy, self.bin_center()[:2])
         rng = np.random.default_rng(seed)
         mujoco.mj_resetData(self.model, self.data)
         self._set_arm(HOME_POSE)
         placed: list[np.ndarray] = []
         if cube_xy is not None:
-            placed.append(np.asarray(cube_xy, dtype=float))
-            self._place_cube(cube_color, placed[0], rng.uniform(-np.pi / 4, np.pi / 4))
+            placed.append(cube_xy)
+            self._place_cube(cube_color, cube_xy, rng.uniform(-np.pi / 4, np.pi / 4))
         for color in CUBE_COLORS:
             if cube_xy is not None and color == cube_color:
                 continue
@@ -96,9 +141,8 @@ class SO100Sim:
             radius = np.sqrt(rng.uniform(r_lo**2, r_hi**2))
             azimuth = rng.uniform(*CUBE_AZIMUTH_RANGE)
             xy = radius * np.array([np.cos(azimuth), np.sin(azimuth)])
-            near_bin = np.all(np.abs(xy - bin_xy) < BIN_CLEARANCE)
             near_cube = any(np.linalg.norm(xy - other) < MIN_CUBE_SPACING for other in placed)
-            if not near_bin and not near_cube:
+            if clear_of_bin(xy, bin_xy) and not near_cube:
                 return xy
 
     def _place_cube(self, color: str, xy: np.ndarray, yaw: float) -> None:
