@@ -13,7 +13,11 @@ Environment variables
 ``COURSE_LEADER_PORT`` serial port of the leader arm you move by hand, e.g. ``/dev/ttyACM0``
 ``COURSE_WORKSPACE``  where datasets, checkpoints and logs go (default ``<repo>/workspace``)
 ``COURSE_SEED``       base random seed (default ``0``)
-``HF_HUB_OFFLINE``    ``1`` (the course default) never contacts the Hugging Face Hub
+``HF_HUB_OFFLINE``    ``1`` never contacts the Hugging Face Hub. Importing ``course_lib`` sets it to ``1``
+                      when it is unset, so ``jupyter lab`` behaves like ``make``; ``0`` uses the hub
+``HF_LEROBOT_CALIBRATION`` where LeRobot keeps arm calibrations. On hardware the course leaves it to
+                      you (unset: LeRobot's default, where ``lerobot-calibrate`` saves); the simulated
+                      arm's files go to ``<workspace>/calibration`` so they never mix with a real arm's
 """
 
 from __future__ import annotations
@@ -53,13 +57,16 @@ class Sizes:
     """Demonstrations in the course dataset (fast recorder), half per cube colour."""
     single_task_episodes: int
     """Demonstrations in the red-cube dataset notebook 04 trains on. Measured at workshop scale: ACT from the
-    camera reached 21/100 with 50 of them and 70/100 with 200, for the same 24 minutes of training."""
+    camera reached 21/100 with 50 of them, 70/100 with 200 and 71/100 with 400, for the same 24 minutes of
+    training. So no scale uses fewer than 200: with 50 the camera policy has not learned to find the cube."""
     record_height: int
     """Camera resolution of the course dataset: small on CPU, where training cost grows with pixels."""
     record_width: int
     lerobot_record_episodes: int
     """Episodes recorded through ``lerobot-record``, which runs in real time."""
     lerobot_record_episode_s: float
+    """At least the expert leader's ``MIN_EPISODE_TIME_S`` (8 s), even at smoke scale: a shorter episode
+    would cut its pick-and-place short."""
     sanity_steps: int
     """Steps of the quick training run that checks loss, gradients and data speed before the real one."""
     eval_episodes: int
@@ -72,7 +79,7 @@ SIZES: dict[str, Sizes] = {
     "smoke": Sizes(
         image_height=96, image_width=128, demo_seconds=1.0, min_free_disk_gb=2,
         record_episodes=4, single_task_episodes=4, record_height=96, record_width=128,
-        lerobot_record_episodes=1, lerobot_record_episode_s=2.0,
+        lerobot_record_episodes=1, lerobot_record_episode_s=8.0,
         sanity_steps=3, eval_episodes=1,
         # Seconds on a CPU: proves the pipeline runs, learns nothing.
         train={
@@ -100,7 +107,7 @@ SIZES: dict[str, Sizes] = {
         }),
     "full": Sizes(
         image_height=480, image_width=640, demo_seconds=10.0, min_free_disk_gb=50,
-        record_episodes=50, single_task_episodes=50, record_height=480, record_width=640,
+        record_episodes=50, single_task_episodes=200, record_height=480, record_width=640,
         lerobot_record_episodes=2, lerobot_record_episode_s=10.0,
         sanity_steps=200, eval_episodes=100,
         # LeRobot's standard model sizes, for a GPU.
@@ -109,6 +116,18 @@ SIZES: dict[str, Sizes] = {
             "diffusion": TrainSizes(steps=200_000, batch_size=64, eval_every=10_000, warmup_steps=500),
         }),
 }
+
+
+def default_hub_offline() -> None:
+    """Set ``HF_HUB_OFFLINE=1`` when it is unset: the course's default, also under ``jupyter lab``.
+
+    The course never needs the Hugging Face Hub, and without a route to it every lookup retries
+    for about 25 s before failing. ``huggingface_hub`` reads the variable once, when it is first
+    imported, so ``course_lib/__init__.py`` calls this before any module imports it. A value the
+    learner set (``0`` to use the hub) is kept.
+    """
+    if not os.environ.get("HF_HUB_OFFLINE"):
+        os.environ["HF_HUB_OFFLINE"] = "1"
 
 
 def _repo_root() -> Path | None:
@@ -144,7 +163,7 @@ class CourseConfig:
     leader_port: str | None = None
     workspace: Path = field(default_factory=default_workspace)
     seed: int = 0
-    hub_offline: bool = False
+    hub_offline: bool = True
 
     def __post_init__(self) -> None:
         if self.scale not in SCALES:
@@ -173,6 +192,18 @@ class CourseConfig:
     @property
     def logs_dir(self) -> Path:
         return self.workspace / "logs"
+
+    def lerobot_cli_environment(self) -> dict[str, str]:
+        """Environment variables LeRobot's commands need on top of the learner's own.
+
+        The simulated arm keeps its calibration files in the workspace, so a simulated run never
+        writes into the folder of a real arm. On hardware nothing is set: the calibration that
+        ``lerobot-calibrate`` saved (in LeRobot's default folder, or in ``HF_LEROBOT_CALIBRATION``
+        if the learner set it) must be the one ``lerobot-record`` finds.
+        """
+        if self.hardware:
+            return {}
+        return {"HF_LEROBOT_CALIBRATION": str(self.workspace / "calibration")}
 
     def ensure_workspace(self) -> Path:
         """Create the workspace folders; fail early, with the fix, if the disk refuses."""
@@ -205,5 +236,5 @@ def load_config() -> CourseConfig:
         leader_port=os.environ.get("COURSE_LEADER_PORT") or None,
         workspace=Path(workspace).expanduser() if workspace else default_workspace(),
         seed=int(os.environ.get("COURSE_SEED", "0")),
-        hub_offline=_env_flag("HF_HUB_OFFLINE", False),
+        hub_offline=_env_flag("HF_HUB_OFFLINE", True),
     )

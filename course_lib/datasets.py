@@ -24,9 +24,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 
 import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+from datasets.exceptions import DatasetGenerationError
 from lerobot.datasets import LeRobotDataset
 from lerobot.datasets.compute_stats import get_feature_stats
 from lerobot.datasets.video_utils import decode_video_frames, get_safe_default_video_backend
+
+from course_lib.sim.scene import HOME_POSE
 
 STATE = "observation.state"
 ACTION = "action"
@@ -36,9 +41,22 @@ STATS_FILENAME = "course_stats.json"
 SPLIT_FILENAME = "course_split.json"
 
 RECORD_AGAIN_HINT = (
-    "Record it again with notebook 02 (or `lerobot-record`), or, if a recording was interrupted, "
-    "continue it with `lerobot-record ... --resume=true` so that the dataset gets finalized."
+    "Record it again with notebook 02 (or `lerobot-record`; `--resume=true` only appends to a dataset "
+    "that was finalized)."
 )
+
+
+def salvage_hint(root: Path) -> str:
+    """The way out of a dataset that a killed or crashed recording left behind.
+
+    ``--resume=true`` cannot help there: resuming reads the same unfinished files and fails.
+    """
+    return (
+        "A `lerobot-record` session that is killed or crashes leaves its files unfinished, and "
+        "`--resume=true` cannot complete them. Run `python -m course_lib.salvage "
+        f"{root}` to keep every episode that reached disk (the original folder is kept aside), "
+        "or record it again with notebook 02 (or `lerobot-record`)."
+    )
 
 
 # ── Loading and summary ─────────────────────────────────────────────────────────────────────
@@ -50,12 +68,49 @@ def _missing_parts(root: Path) -> list[str]:
     return [part for part in required if not (root / part).exists()]
 
 
+class DamagedDatasetError(ValueError):
+    """A parquet file of a dataset cannot be read; the message names each file and the fix."""
+
+
+def parquet_problem(path: Path, read_all: bool = False) -> str | None:
+    """Why pyarrow cannot read ``path``, or None when it can.
+
+    Reading only the footer is enough for the usual damage (a truncated, zero-filled or never
+    finished file all lose their footer) and costs milliseconds; ``read_all`` also decodes every
+    page, for damage inside a file whose footer survived.
+    """
+    try:
+        pq.read_table(path) if read_all else pq.read_metadata(path)
+    except (pa.ArrowException, OSError) as error:
+        return str(error)
+    return None
+
+
+def damaged_parquet_files(root: Path, read_all: bool = False) -> dict[Path, str]:
+    """Every parquet file under ``meta/`` and ``data/`` that cannot be read, with the reason."""
+    files = sorted(Path(root, "meta").rglob("*.parquet")) + sorted(Path(root, "data").rglob("*.parquet"))
+    return {path: problem for path in files if (problem := parquet_problem(path, read_all))}
+
+
+def damaged_dataset_error(root: Path, damaged: dict[Path, str]) -> DamagedDatasetError:
+    """An error naming each unreadable file (LeRobot's own names none, or only in a log line)."""
+    listing = "; ".join(f"{path.relative_to(root)} ({problem})" for path, problem in damaged.items())
+    return DamagedDatasetError(
+        f"{root} has damaged parquet files: {listing}. Restore the folder from a copy if you have "
+        f"one. Otherwise run `python -m course_lib.salvage {root}`: it keeps every episode that can "
+        "still be read (the damaged folder is kept aside), and you re-record the episodes it reports "
+        "lost."
+    )
+
+
 def load_local_dataset(root: Path, repo_id: str | None = None) -> LeRobotDataset:
     """Open a dataset from disk only, with an error that says what is wrong.
 
     ``LeRobotDataset`` falls back to the Hugging Face Hub when local files are missing, which
-    offline turns a typo in a path into a confusing download error (and creates the empty folder).
-    We check the folder first and name the missing piece instead.
+    offline turns a typo in a path into a confusing download error (and creates the empty folder);
+    and a damaged parquet file surfaces as ``datasets``' "An error occurred while generating the
+    dataset", naming the file at best in an earlier log line. We check the folder and the files
+    first and name the missing or damaged piece instead.
     """
     root = Path(root)
     if not root.is_dir():
@@ -64,7 +119,7 @@ def load_local_dataset(root: Path, repo_id: str | None = None) -> LeRobotDataset
     if missing:
         raise FileNotFoundError(
             f"{root} is not a finalized LeRobot v3 dataset: missing {', '.join(missing)}. "
-            f"{RECORD_AGAIN_HINT}"
+            f"{salvage_hint(root)}"
         )
     version = json.loads((root / "meta/info.json").read_text()).get("codebase_version", "?")
     if not str(version).startswith("v3"):
@@ -72,7 +127,16 @@ def load_local_dataset(root: Path, repo_id: str | None = None) -> LeRobotDataset
             f"{root} is a LeRobot {version} dataset; this course reads v3.0. Convert it with "
             "`python -m lerobot.scripts.convert_dataset_v21_to_v30` or record it again."
         )
-    return LeRobotDataset(repo_id or f"local/{root.name}", root=root)
+    damaged = damaged_parquet_files(root)
+    if damaged:
+        raise damaged_dataset_error(root, damaged)
+    try:
+        return LeRobotDataset(repo_id or f"local/{root.name}", root=root)
+    except (DatasetGenerationError, pa.ArrowException, OSError) as error:
+        damaged = damaged_parquet_files(root, read_all=True)
+        if damaged:
+            raise damaged_dataset_error(root, damaged) from error
+        raise
 
 
 def camera_names(dataset: LeRobotDataset) -> list[str]:
@@ -242,6 +306,25 @@ class ValidationConfig:
     """Largest accepted median gap between a target and the position reached."""
     untracked_joints: tuple[str, ...] = ("gripper.pos",)
     """A gripper closed on a cube never reaches its target, so it is left out of the tracking check."""
+    home_pose: tuple[float, ...] | None = tuple(HOME_POSE.tolist())
+    """Where every episode starts (the simulator resets the arm there); ``None`` skips the check."""
+    home_tolerance_deg: float = 3.0
+    max_joint_step_deg: float = 40.0
+    """Largest change of an arm joint between two frames. The expert moves a joint at most ~130 deg/s
+    and the simulated arm catches up at most 0.2 s per frame, so a bigger jump is a scene laid out
+    anew mid-episode (the arm teleported home), not motion."""
+    closed_below: float = 10.0
+    """A gripper target below this closes the jaws."""
+    holding_above: float = 8.0
+    """A closing gripper that measures more is blocked by an object: ~17 on a 2.5 cm cube, ~0 on nothing."""
+    released_above: float = 30.0
+    """A gripper that measures more after holding has let go (the expert opens it to 40)."""
+    min_hold_frames: int = 5
+    rest_frames: int = 5
+    """The episode's last frames, in which the arm must be still: the demonstration has ended."""
+    rest_tolerance_deg: float = 1.0
+    duplicate_tolerance_deg: float = 0.5
+    """Two episodes whose arm targets at the grasp agree this closely picked the same cube spot."""
 
 
 @dataclass
@@ -286,11 +369,20 @@ class ValidationReport:
 
 
 def check_images(dataset: LeRobotDataset, episode_index: int, timestamps: np.ndarray) -> tuple[bool, str]:
-    """Decode the first and last frame of each camera and compare with the declared shape."""
+    """Decode the first and last frame of each camera and compare with the declared shape.
+
+    A video that ends before the episode's last row (an encoder that dropped frames under load)
+    cannot decode the last timestamp: that is reported as a failed check, not raised.
+    """
     wrong = []
     for camera in camera_names(dataset):
         expected = tuple(dataset.features[CAMERA_PREFIX + camera]["shape"])
-        decoded = decode_camera(dataset, episode_index, camera, timestamps[[0, -1]])
+        try:
+            decoded = decode_camera(dataset, episode_index, camera, timestamps[[0, -1]])
+        except (IndexError, ValueError, RuntimeError) as error:
+            wrong.append(f"{camera} video does not cover the episode's {len(timestamps)} rows ({error}); "
+                         f"frames were lost while encoding: re-record this episode")
+            continue
         if decoded.shape[1:] != expected:
             wrong.append(f"{camera} {decoded.shape[1:]} != {expected}")
     return not wrong, "; ".join(wrong) or "shapes match the features"
@@ -341,16 +433,115 @@ def check_task(dataset: LeRobotDataset, task_indices: np.ndarray) -> tuple[bool,
     return True, " | ".join(sorted(tasks))
 
 
-def check_episode(dataset: LeRobotDataset, episode_index: int, config: ValidationConfig) -> EpisodeCheck:
-    """Run every check on one episode."""
+GRIPPER = "gripper.pos"
+
+
+def arm_columns(joint_names: list[str]) -> list[int]:
+    """Indices of the joints that move the arm (all but the gripper)."""
+    return [i for i, name in enumerate(joint_names) if name != GRIPPER]
+
+
+def check_starts_home(frames: dict, config: ValidationConfig) -> tuple[bool, str]:
+    """Each demonstration starts from the home pose; one that does not continues an earlier one."""
+    if config.home_pose is None:
+        return True, "not checked (home_pose=None)"
+    offset = float(np.max(np.abs(frames["state"][0] - np.asarray(config.home_pose))))
+    detail = f"first frame {offset:.1f} deg from the home pose (tolerance {config.home_tolerance_deg})"
+    return offset <= config.home_tolerance_deg, detail
+
+
+def check_continuity(frames: dict, joint_names: list[str], config: ValidationConfig) -> tuple[bool, str]:
+    """No arm joint jumps further between two frames than the arm can move: the scene stayed the same."""
+    steps = np.abs(np.diff(frames["state"][:, arm_columns(joint_names)], axis=0))
+    if not np.any(np.isfinite(steps)):
+        return True, "too short to compare frames"
+    frame = int(np.nanargmax(np.nanmax(steps, axis=1)))
+    jump = float(np.nanmax(steps))
+    detail = f"largest joint step {jump:.1f} deg (frame {frame} to {frame + 1}; limit {config.max_joint_step_deg})"
+    if jump > config.max_joint_step_deg:
+        detail += ": the arm was teleported, as when the scene is laid out anew mid-episode"
+    return jump <= config.max_joint_step_deg, detail
+
+
+def holding_frames(frames: dict, joint_names: list[str], config: ValidationConfig) -> np.ndarray:
+    """Frames in which the gripper is told to close but an object keeps its jaws apart."""
+    gripper = joint_names.index(GRIPPER)
+    closing = frames["action"][:, gripper] < config.closed_below
+    return np.flatnonzero(closing & (frames["state"][:, gripper] > config.holding_above))
+
+
+def check_task_done(frames: dict, joint_names: list[str], config: ValidationConfig) -> tuple[bool, str]:
+    """The gripper held an object, let go of it, and the arm is still at the end: the demo finished.
+
+    An episode cut mid-task ends holding the cube, or with the arm still moving.
+    """
+    if GRIPPER not in joint_names:
+        return True, f"not checked (no {GRIPPER} joint)"
+    held = holding_frames(frames, joint_names, config)
+    if len(held) < config.min_hold_frames:
+        return False, f"the gripper never closed on an object ({len(held)} frames, need {config.min_hold_frames})"
+    after = frames["state"][held[-1] + 1 :, joint_names.index(GRIPPER)]
+    if not np.any(after > config.released_above):
+        return False, "the gripper still holds the object at the end: the episode stopped mid-task"
+    tail = frames["state"][-config.rest_frames :, arm_columns(joint_names)]
+    motion = float(np.max(np.ptp(tail, axis=0)))
+    if motion > config.rest_tolerance_deg:
+        return False, f"the arm still moves at the end ({motion:.1f} deg over the last {config.rest_frames} frames)"
+    return True, f"held for {len(held)} frames, released, at rest ({motion:.2f} deg)"
+
+
+def grasp_signatures(dataset: LeRobotDataset, config: ValidationConfig) -> dict[int, np.ndarray]:
+    """The arm targets at the first holding frame of every episode that has one.
+
+    They encode where the cube was; a repeated scene (a resumed recording that restarted the
+    scene seeds) repeats them exactly, whatever the timing of the loop.
+    """
+    joint_names = dataset.features[ACTION]["names"]
+    if GRIPPER not in joint_names:
+        return {}
+    rows = dataset.hf_dataset.with_format("numpy", columns=[STATE, ACTION])[:]
+    signatures = {}
+    for index in range(dataset.meta.total_episodes):
+        span = _frame_range(dataset, index)
+        frames = {"state": rows[STATE][span.start : span.stop], "action": rows[ACTION][span.start : span.stop]}
+        held = holding_frames(frames, joint_names, config)
+        if len(held):
+            signatures[index] = frames["action"][held[0], arm_columns(joint_names)]
+    return signatures
+
+
+def check_distinct(
+    episode_index: int, signatures: dict[int, np.ndarray], config: ValidationConfig
+) -> tuple[bool, str]:
+    """An episode must not repeat an earlier one's scene: copies add nothing and skew the split."""
+    mine = signatures.get(episode_index)
+    if mine is None:
+        return True, "no grasp to compare"
+    earlier = [other for other, signature in signatures.items()
+               if other < episode_index and np.max(np.abs(signature - mine)) <= config.duplicate_tolerance_deg]
+    if earlier:
+        return False, f"repeats episode {earlier[0]} (same grasp pose): the same scene was recorded twice"
+    return True, "no earlier episode has the same grasp"
+
+
+def check_episode(
+    dataset: LeRobotDataset, episode_index: int, config: ValidationConfig,
+    signatures: dict[int, np.ndarray] | None = None,
+) -> EpisodeCheck:
+    """Run every check on one episode (``signatures``: :func:`grasp_signatures`, computed if absent)."""
     frames = episode_frames(dataset, episode_index)
     joint_names = dataset.features[ACTION]["names"]
+    signatures = grasp_signatures(dataset, config) if signatures is None else signatures
     check = EpisodeCheck(episode_index)
     check.results["images"] = check_images(dataset, episode_index, frames["timestamp"])
     check.results["finite"] = check_finite(frames)
     check.results["tracking"] = check_tracking(frames, joint_names, config)
     check.results["length"] = check_length(len(frames["state"]), dataset.fps, config)
     check.results["task"] = check_task(dataset, frames["task_index"])
+    check.results["starts_home"] = check_starts_home(frames, config)
+    check.results["continuity"] = check_continuity(frames, joint_names, config)
+    check.results["task_done"] = check_task_done(frames, joint_names, config)
+    check.results["distinct"] = check_distinct(episode_index, signatures, config)
     return check
 
 
@@ -360,12 +551,14 @@ def validate_episodes(
     """Check ``n`` randomly chosen episodes (all of them when the dataset has fewer).
 
     A sample keeps the check fast on large datasets while still catching systematic problems
-    (a wrong camera resolution, a miscalibrated joint) that affect every episode.
+    (a wrong camera resolution, a miscalibrated joint) that affect every episode. Duplicates are
+    looked for among all episodes, from the joint columns alone.
     """
     config = config or ValidationConfig()
     total = dataset.meta.total_episodes
     chosen = np.random.default_rng(seed).choice(total, size=min(n, total), replace=False)
-    return ValidationReport([check_episode(dataset, int(index), config) for index in sorted(chosen)])
+    signatures = grasp_signatures(dataset, config)
+    return ValidationReport([check_episode(dataset, int(index), config, signatures) for index in sorted(chosen)])
 
 
 # ── Train/validation split ──────────────────────────────────────────────────────────────────

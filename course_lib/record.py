@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import errno
 import json
+import logging
 import os
 import shutil
 import threading
@@ -40,6 +41,7 @@ from course_lib.robots import SimCameraConfig, SO100SimRobot, SO100SimRobotConfi
 from course_lib.sim import CUBE_COLORS, ScriptedExpert, task_for
 from course_lib.sim.scene import CUBE_HALF_SIZE
 from course_lib.sim.units import GRIPPER_INDEX
+from course_lib.teleoperators.sim_leaders import MIN_EPISODE_TIME_S
 
 # The video encoders print their whole configuration for every video unless told to log errors
 # only: SVT-AV1 reads SVT_LOG; x264 logs through FFmpeg, whose default logger LeRobot restores.
@@ -55,6 +57,9 @@ ENVIRONMENT_STATE_NAMES = [f"target_cube.{axis}" for axis in CUBE_POSE_NAMES]
 LIFTED_HEIGHT = 3 * CUBE_HALF_SIZE  # a cube whose centre rose this high was picked up
 DROP_HEIGHT = 0.05  # a spoiled episode lets go here: just after the lift, far from the bin
 PERTURBATIONS = ("nudged_cube", "dropped_cube")
+# LeRobot's streaming encoder drops a frame when its queue stays full for 0.1 s (a starved CPU)
+# and only logs a warning; this logger is where the warning appears.
+ENCODER_LOGGER = "lerobot.datasets.video_utils"
 
 
 @dataclass
@@ -99,6 +104,8 @@ class RecordReport:
     perturbed: int = 0
     frames: int = 0
     wall_s: float = 0.0
+    save_s: float = 0.0
+    """Part of ``wall_s`` spent saving kept episodes (LeRobot's save, finalize and reopen)."""
     total_episodes: int = 0
     fps: int = 30
 
@@ -119,9 +126,10 @@ class RecordReport:
 
 
 def make_robot(config: RecordConfig) -> SO100SimRobot:
+    """The simulated arm stepped one frame per call: this recorder runs faster than real time."""
     cameras = {name: SimCameraConfig(width=config.image_width, height=config.image_height, fps=config.fps)
                for name in config.cameras}
-    return SO100SimRobot(SO100SimRobotConfig(cameras=cameras, fps=config.fps, seed=config.seed))
+    return SO100SimRobot(SO100SimRobotConfig(cameras=cameras, fps=config.fps, seed=config.seed, real_time=False))
 
 
 def dataset_features(robot: SO100SimRobot, privileged_state: bool) -> dict[str, dict]:
@@ -225,6 +233,21 @@ def record_episode(robot: SO100SimRobot, dataset: LeRobotDataset, color: str, se
     return "missed_grasp" if highest < LIFTED_HEIGHT else "dropped_cube"
 
 
+class DroppedFrameCounter(logging.Handler):
+    """Counts the streaming encoder's "dropped frame" warnings: its only public sign of a lost frame.
+
+    A video with a frame missing no longer lines up with the episode's timestamps, so the
+    recorder discards such an episode instead of saving it.
+    """
+
+    def __init__(self) -> None:
+        super().__init__(logging.WARNING)
+        self.count = 0
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.count += "dropped" in record.getMessage()
+
+
 def add_frame(dataset: LeRobotDataset, observation: dict, action: dict, task: str) -> None:
     """One dataset frame from the robot's observation and the leader's action, as ``lerobot-record`` builds it."""
     dataset.add_frame({**build_dataset_frame(dataset.features, observation, OBS_STR),
@@ -318,6 +341,8 @@ def record_demonstrations(config: RecordConfig, progress: bool = True) -> Record
     # Seeded by how much is already recorded: a resumed session draws new scenes, not repeats.
     rng = np.random.default_rng([config.seed, dataset.num_episodes])
     report = RecordReport(fps=config.fps)
+    dropped = DroppedFrameCounter()
+    logging.getLogger(ENCODER_LOGGER).addHandler(dropped)
     robot.connect()
     bar = tqdm(total=config.num_episodes, desc="recording", unit="episode", disable=not progress)
     start = time.perf_counter()
@@ -327,17 +352,23 @@ def record_demonstrations(config: RecordConfig, progress: bool = True) -> Record
             kind = rng.choice(PERTURBATIONS) if rng.random() < config.perturbation_rate else None
             report.perturbed += kind is not None
             scene_seed = int(rng.integers(2**31))
+            dropped.count = 0
             failure = record_episode(robot, dataset, color, scene_seed, EpisodeSpoiler(kind, rng), config)
+            if failure is None and dropped.count:
+                failure = "dropped_frames"
             if failure is not None:
                 dataset.clear_episode_buffer()
                 report.discarded[failure] = report.discarded.get(failure, 0) + 1
                 continue
             report.frames += dataset.writer.episode_buffer["size"]
+            save_start = time.perf_counter()
             dataset = save_episode_safely(dataset, config)
+            report.save_s += time.perf_counter() - save_start
             report.kept += 1
             bar.update()
     finally:
         bar.close()
+        logging.getLogger(ENCODER_LOGGER).removeHandler(dropped)
         robot.disconnect()
         dataset.finalize()
         repair_interrupted_save(config.root)
@@ -401,19 +432,39 @@ def robot_and_leader_flags(course: CourseConfig, cameras: tuple[str, ...], heigh
             "--teleop.type=so100_leader", f"--teleop.port={course.leader_port}", "--teleop.id=leader"]
 
 
+def recorded_episodes(root: Path) -> int:
+    """Episodes a dataset to be resumed already holds, from its metadata alone."""
+    info = root / "meta" / "info.json"
+    if not info.is_file():
+        raise FileNotFoundError(f"resume=True, but there is no dataset at {root} to resume: record it with "
+                                f"resume=False first, or check the root")
+    return int(json.loads(info.read_text())["total_episodes"])
+
+
+def simulator_flags(course: CourseConfig, root: Path, episode_time_s: float, resume: bool) -> list[str]:
+    """The scene seed, and the episode time the expert leader must fit its demonstration into."""
+    if episode_time_s < MIN_EPISODE_TIME_S:
+        raise ValueError(f"episode_time_s={episode_time_s} is too short for the expert's whole pick-and-place: "
+                         f"use at least {MIN_EPISODE_TIME_S} s")
+    recorded = recorded_episodes(Path(root)) if resume else 0
+    return [f"--robot.seed={course.seed + recorded}", f"--teleop.episode_time_s={episode_time_s}"]
+
+
 def lerobot_record_command(course: CourseConfig, root: Path, repo_id: str, task: str, num_episodes: int,
                            episode_time_s: float = 12.0, reset_time_s: float = 2.0,
                            cameras: tuple[str, ...] = ("front", "wrist"), image_height: int = 480,
                            image_width: int = 640, resume: bool = False) -> list[str]:
-    """The ``lerobot-record`` command a learner types, for the simulator or (``COURSE_HARDWARE=1``) the arm."""
+    """The ``lerobot-record`` command a learner types, for the simulator or (``COURSE_HARDWARE=1``) the arm.
+
+    In the simulator, scene ``k`` of the command is seeded with ``course.seed + k``, counting the
+    episodes a resumed dataset already holds: a resumed recording continues with new scenes.
+    """
     if not task.strip():
         raise ValueError("a task string is required (e.g. 'pick the red cube and place it in the bin'): "
                          "policies conditioned on language learn nothing from an empty instruction")
-    timing = []
-    if not course.hardware:  # the virtual leader keeps in step with the record/reset rhythm
-        timing = [f"--teleop.episode_time_s={episode_time_s}", f"--teleop.reset_time_s={reset_time_s}"]
+    sim_flags = [] if course.hardware else simulator_flags(course, root, episode_time_s, resume)
     return [
-        "lerobot-record", *robot_and_leader_flags(course, cameras, image_height, image_width), *timing,
+        "lerobot-record", *robot_and_leader_flags(course, cameras, image_height, image_width), *sim_flags,
         f"--dataset.repo_id={repo_id}", f"--dataset.root={root}", f"--dataset.single_task={task}",
         f"--dataset.num_episodes={num_episodes}",
         f"--dataset.episode_time_s={episode_time_s}", f"--dataset.reset_time_s={reset_time_s}",

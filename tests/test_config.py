@@ -1,3 +1,6 @@
+import os
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
@@ -46,6 +49,44 @@ def test_hub_offline_follows_hf_variable(monkeypatch):
     assert load_config().hub_offline
     monkeypatch.setenv("HF_HUB_OFFLINE", "0")
     assert not load_config().hub_offline
+
+
+def test_hub_offline_is_the_default_when_unset(monkeypatch):
+    monkeypatch.delenv("HF_HUB_OFFLINE", raising=False)
+    assert load_config().hub_offline
+
+
+@pytest.mark.parametrize(("value", "expected"), [(None, "True"), ("0", "False")])
+def test_importing_course_lib_makes_huggingface_hub_offline_unless_set(value, expected):
+    """A fresh interpreter, as a `jupyter lab` kernel is: the hub library must see the course default."""
+    environment = {key: val for key, val in os.environ.items() if key != "HF_HUB_OFFLINE"}
+    if value is not None:
+        environment["HF_HUB_OFFLINE"] = value
+    probe = "import course_lib, huggingface_hub.constants as c; print(c.HF_HUB_OFFLINE)"
+    run = subprocess.run([sys.executable, "-c", probe], env=environment, capture_output=True, text=True, check=True)
+    assert run.stdout.strip() == expected
+
+
+def test_simulated_arm_keeps_its_calibration_in_the_workspace(tmp_path):
+    environment = CourseConfig(workspace=tmp_path).lerobot_cli_environment()
+    assert environment == {"HF_LEROBOT_CALIBRATION": str(tmp_path / "calibration")}
+
+
+def test_real_arm_keeps_lerobots_calibration_folder(tmp_path):
+    """lerobot-calibrate saved to LeRobot's default (or the learner's HF_LEROBOT_CALIBRATION): don't redirect it."""
+    real_arm = CourseConfig(hardware=True, robot_port="/dev/ttyACM1", workspace=tmp_path)
+    assert real_arm.lerobot_cli_environment() == {}
+
+
+def test_no_scale_trains_the_single_task_policy_on_fewer_than_200_demonstrations():
+    """Measured: camera ACT 21/100 with 50 demonstrations, 70/100 with 200 (config.Sizes.single_task_episodes)."""
+    assert SIZES["full"].single_task_episodes >= SIZES["workshop"].single_task_episodes >= 200
+
+
+def test_lerobot_record_episodes_fit_the_expert_leaders_demonstration():
+    from course_lib.teleoperators.sim_leaders import MIN_EPISODE_TIME_S
+
+    assert all(sizes.lerobot_record_episode_s >= MIN_EPISODE_TIME_S for sizes in SIZES.values())
 
 
 def test_workspace_folders_are_created(tmp_path, monkeypatch):

@@ -100,6 +100,32 @@ def test_validation_names_the_failing_check(broken_dataset: LeRobotDataset) -> N
     assert "episode 1: tracking" in table and "FAIL" in table
 
 
+def test_validation_reports_a_video_shorter_than_its_rows(good_dataset: LeRobotDataset, monkeypatch) -> None:
+    # What decoding raises when an encoder dropped frames under load: a failed check, not a crash.
+    def short_video(*args, **kwargs):
+        raise IndexError("Invalid frame index=212 for streamIndex=0; must be less than 212")
+
+    monkeypatch.setattr(ds, "decode_camera", short_video)
+    report = ds.validate_episodes(good_dataset, n=1)
+    assert not report.ok and report.episodes[0].failed() == ["images"]
+    assert "re-record this episode" in report.episodes[0].results["images"][1]
+
+
+def test_validation_catches_what_a_desynchronised_recording_leaves(tmp_path: Path) -> None:
+    """A repeated scene, an episode that continues the previous one, one cut mid-task, a scene re-laid."""
+    defects = {1: "duplicate", 2: "not_home", 3: "cut_mid_task", 4: "scene_relaid"}
+    dataset = ds.load_local_dataset(make_synthetic_dataset(tmp_path / "desynced", defects=defects))
+    report = ds.validate_episodes(dataset, n=10)
+    assert report.failed_episodes() == {1: ["distinct"], 2: ["starts_home"], 3: ["task_done"], 4: ["continuity"]}
+    table = str(report)
+    assert "repeats episode 0" in table and "still holds the object" in table and "teleported" in table
+
+
+def test_validation_of_a_real_arm_can_skip_the_home_pose(good_dataset: LeRobotDataset) -> None:
+    report = ds.validate_episodes(good_dataset, n=1, config=ds.ValidationConfig(home_pose=None))
+    assert report.episodes[0].results["starts_home"] == (True, "not checked (home_pose=None)")
+
+
 def test_validation_length_range_is_configurable(good_dataset: LeRobotDataset) -> None:
     report = ds.validate_episodes(good_dataset, n=2, config=ds.ValidationConfig(min_seconds=2.0))
     assert all(check.failed() == ["length"] for check in report.episodes)

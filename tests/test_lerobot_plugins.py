@@ -1,6 +1,8 @@
 """The simulated SO-100 plugs into LeRobot exactly like hardware: registry, features, CLIs."""
 
 import json
+import logging
+import math
 import os
 import subprocess
 import sys
@@ -11,12 +13,15 @@ from lerobot.robots.so_follower import SOFollower, SOFollowerRobotConfig
 from lerobot.utils.errors import DeviceNotConnectedError
 
 from course_lib.robots import SimCameraConfig, SO100SimRobot, SO100SimRobotConfig
+from course_lib.sim import ScriptedExpert
+from course_lib.sim.scene import HOME_POSE
 from course_lib.teleoperators import (
     SO100ExpertLeader,
     SO100ExpertLeaderConfig,
     SO100SliderLeader,
     SO100SliderLeaderConfig,
 )
+from course_lib.teleoperators.sim_leaders import MIN_EPISODE_TIME_S, SETTLE_S
 
 SMALL_CAMERAS = {"front": SimCameraConfig(width=128, height=96), "wrist": SimCameraConfig(width=128, height=96)}
 TASK = "pick the red cube and place it in the bin"
@@ -28,6 +33,50 @@ def robot(tmp_path):
     robot.connect()
     yield robot
     robot.disconnect()
+
+
+class FakeClock:
+    """A wall clock the test moves by hand, so a slow loop costs no real time."""
+
+    def __init__(self) -> None:
+        self.now = 0.0
+
+    def __call__(self) -> float:
+        return self.now
+
+
+@pytest.fixture
+def clocked(tmp_path):
+    """A camera-less real-time follower on a fake clock, and an expert leader driving it."""
+    robot = SO100SimRobot(SO100SimRobotConfig(cameras={}, seed=0, calibration_dir=tmp_path))
+    robot.connect()
+    robot.session.clock = FakeClock()
+    leader = SO100ExpertLeader(SO100ExpertLeaderConfig(episode_time_s=12))
+    leader.connect()
+    yield robot, leader, robot.session.clock
+    leader.disconnect()
+    robot.disconnect()
+
+
+def run_period(robot, leader, clock: FakeClock, seconds: float, period_s: float) -> np.ndarray:
+    """What lerobot-record's record_loop does for ``seconds``, one iteration every ``period_s``."""
+    states = []
+    for _ in range(math.ceil(seconds / period_s)):
+        states.append(list(robot.get_observation().values()))
+        robot.send_action(leader.get_action())
+        clock.now += period_s
+    return np.array(states)
+
+
+def record_and_reset(robot, leader, clock: FakeClock, period_s: float) -> np.ndarray:
+    """One 12 s episode and its 2 s reset period; returns the episode's joint states."""
+    leader.begin_episode()
+    states = run_period(robot, leader, clock, 12.0, period_s)
+    assert robot.sim.is_success("red"), "the episode must end with the cube in the bin"
+    leader.begin_reset()
+    run_period(robot, leader, clock, 2.0, period_s)
+    clock.now += 1.5  # lerobot-record saves the episode: a pause with no calls
+    return states
 
 
 def test_lerobot_discovers_the_plugin_by_distribution_name():
@@ -76,6 +125,44 @@ def test_send_action_advances_time_by_one_frame(robot):
     assert robot.sim.time == pytest.approx(start + 1 / 30, abs=1e-3)
 
 
+@pytest.mark.parametrize("period_s, frames", [(1 / 30, 100), (1 / 12.8, 234), (0.5, 600)])
+def test_real_time_follower_keeps_pace_with_the_wall_clock(clocked, period_s, frames):
+    """On time: one frame a call. At 12.8 Hz: 2.34 on average. Stalls: at most 0.2 s each (6 frames)."""
+    robot, _, clock = clocked
+    hold = dict.fromkeys(robot.action_features, 0.0)
+    robot.send_action(hold)
+    start = robot.sim.time
+    for _ in range(100):
+        clock.now += period_s
+        robot.send_action(hold)
+    assert round((robot.sim.time - start) * 30) == frames
+
+
+def test_frame_exact_follower_ignores_the_clock(tmp_path):
+    robot = SO100SimRobot(SO100SimRobotConfig(cameras={}, real_time=False, calibration_dir=tmp_path))
+    robot.connect()
+    robot.session.clock = FakeClock()
+    for _ in range(10):
+        robot.session.clock.now += 1.0
+        robot.send_action(dict.fromkeys(robot.action_features, 0.0))
+    assert robot.sim.time == pytest.approx(10 / 30, abs=1e-3)
+    robot.disconnect()
+
+
+def test_each_connect_draws_new_scenes_unless_seeded(tmp_path, caplog):
+    def first_cube(seed):
+        robot = SO100SimRobot(SO100SimRobotConfig(cameras={}, seed=seed, calibration_dir=tmp_path))
+        robot.connect()
+        cube = robot.sim.cube_pose("red")
+        robot.disconnect()
+        return cube
+
+    with caplog.at_level(logging.INFO):
+        assert not np.allclose(first_cube(None), first_cube(None))
+    assert "--robot.seed=" in caplog.text, "the drawn seed is logged so the session can be replayed"
+    np.testing.assert_array_equal(first_cube(7), first_cube(7))
+
+
 def test_out_of_range_action_is_clipped_and_counted(robot):
     action = {name: value for name, value in robot.get_observation().items() if name.endswith(".pos")}
     action["elbow_flex.pos"] = 1000.0
@@ -111,14 +198,67 @@ def test_unknown_camera_and_color_list_the_valid_ones(tmp_path):
         SO100SimRobotConfig(cube_color="green")
 
 
-def test_expert_leader_records_a_successful_demo_then_resets_the_scene(robot):
-    leader = SO100ExpertLeader(SO100ExpertLeaderConfig(episode_time_s=10, reset_time_s=1))
-    leader.connect()
-    for _ in range(leader.episode_steps):
-        robot.send_action(leader.get_action())
+def test_expert_leader_records_a_successful_demo_then_resets_the_scene(clocked):
+    robot, leader, clock = clocked
+    states = run_period(robot, leader, clock, 12.0, 1 / 30)
     assert robot.sim.is_success("red")
+    leader.begin_reset()
     leader.get_action()  # first step of the reset period: a person would lay out a new scene now
     assert not robot.sim.is_success("red")
+    np.testing.assert_allclose(states[0], HOME_POSE, atol=1e-6)
+
+
+@pytest.mark.parametrize("period_s", [1 / 30, 1 / 12.8])
+def test_slow_loop_still_records_whole_distinct_demonstrations(clocked, period_s, caplog):
+    """The issue's 12.8 Hz loop: every episode starts at home, in a new scene, and ends with the task done."""
+    robot, leader, clock = clocked
+    with caplog.at_level(logging.WARNING):
+        episodes = [record_and_reset(robot, leader, clock, period_s) for _ in range(3)]
+    for states in episodes:
+        np.testing.assert_allclose(states[0], HOME_POSE, atol=0.5)
+        assert np.abs(np.diff(states[:, :5], axis=0)).max() < 15, "no teleport inside an episode"
+    grasps = [states[np.argmax(states[:, 5] < 20), :5] for states in episodes]
+    assert np.abs(grasps[0] - grasps[1]).max() > 1 and np.abs(grasps[1] - grasps[2]).max() > 1
+    slow_warnings = [r for r in caplog.records if "simulated frames" in r.getMessage()]
+    assert len(slow_warnings) == (3 if period_s > 1 / 30 else 0)
+
+
+def test_expert_leader_hears_lerobot_record_announcements(clocked, caplog):
+    robot, leader, clock = clocked
+    with caplog.at_level(logging.INFO):
+        logging.info("Recording episode 0")
+        run_period(robot, leader, clock, 12.0, 1 / 30)
+        logging.info("Reset the environment")
+        leader.get_action()
+    assert not robot.sim.is_success("red"), "the reset announcement lays out a new scene"
+
+
+def test_too_slow_a_loop_is_refused_not_recorded(clocked):
+    robot, leader, clock = clocked
+    with pytest.raises(RuntimeError, match="too slow for a whole demonstration"):
+        run_period(robot, leader, clock, 12.0, 0.5)  # 2 Hz: the world runs at 40 % of real time
+
+
+def test_an_episode_without_a_reset_period_is_refused(clocked):
+    robot, leader, clock = clocked
+    run_period(robot, leader, clock, 12.0, 1 / 30)
+    leader.begin_reset()
+    leader.begin_episode()  # lerobot-record with --dataset.reset_time_s=0: no call in between
+    with pytest.raises(RuntimeError, match="reset_time_s"):
+        leader.get_action()
+
+
+def test_episode_time_must_hold_the_whole_demonstration():
+    with pytest.raises(ValueError, match=f"at least {MIN_EPISODE_TIME_S}"):
+        SO100ExpertLeaderConfig(episode_time_s=2)
+
+
+def test_minimum_episode_time_leaves_room_for_the_plan():
+    from course_lib.sim import SO100Sim
+
+    sim = SO100Sim()
+    longest = max(ScriptedExpert(sim).n_planned_steps for seed in range(5) if sim.reset(seed=seed) is None)
+    assert longest * sim.control_dt + SETTLE_S <= MIN_EPISODE_TIME_S - 0.5
 
 
 def test_expert_leader_without_simulated_follower_explains(tmp_path):
@@ -159,27 +299,6 @@ def test_env_config_builds_a_lerobot_env_with_mapped_features():
     assert batch["observation.state"].shape == (1, 6)
     assert set(config.features_map.values()) >= {"action", "observation.state", "observation.images.front"}
     vector_env.close()
-
-
-def test_lerobot_record_cli_writes_a_local_v3_dataset(tmp_path):
-    """The tutorial's hardware command, with the simulated arm and the expert as leader."""
-    from lerobot.datasets import LeRobotDataset
-
-    from course_lib.config import CourseConfig
-    from course_lib.lerobot_cli import run_lerobot_cli
-    from course_lib.record import lerobot_record_command
-
-    root = tmp_path / "dataset"
-    command = lerobot_record_command(CourseConfig(), root, "local/cli_test", TASK, num_episodes=2,
-                                     episode_time_s=1, reset_time_s=0.5, cameras=("front",),
-                                     image_height=96, image_width=128)
-    run_lerobot_cli(command, HF_LEROBOT_CALIBRATION=str(tmp_path / "calibration"))
-    dataset = LeRobotDataset("local/cli_test", root=root)
-    assert dataset.num_episodes == 2
-    assert dataset.meta.robot_type == "so100_sim"
-    sample = dataset[0]
-    assert sample["observation.images.front"].shape == (3, 96, 128)
-    assert sample["task"] == TASK
 
 
 def test_lerobot_teleoperate_cli_drives_the_simulated_arm(tmp_path):

@@ -63,6 +63,27 @@ def test_spoiled_attempts_are_detected_and_discarded(tmp_path):
     assert set(report.discarded) <= {"missed_grasp", "dropped_cube"}
 
 
+def test_an_episode_whose_encoder_dropped_a_frame_is_discarded(tmp_path, monkeypatch):
+    import logging
+
+    from lerobot.datasets.video_utils import StreamingVideoEncoder
+
+    feed_frame, calls = StreamingVideoEncoder.feed_frame, []
+
+    def drop_the_first_frame(self, video_key, image):
+        calls.append(video_key)
+        if len(calls) == 1:  # what LeRobot logs when its queue stays full
+            logging.getLogger("lerobot.datasets.video_utils").warning(
+                f"Encoder queue full for {video_key}, dropped 1 frame(s).")
+            return
+        feed_frame(self, video_key, image)
+
+    monkeypatch.setattr(StreamingVideoEncoder, "feed_frame", drop_the_first_frame)
+    report = record_demonstrations(small_config(tmp_path / "d", num_episodes=1), progress=False)
+    assert report.kept == 1 and report.discarded == {"dropped_frames": 1}
+    assert validate_episodes(load_local_dataset(tmp_path / "d"), n=1).ok
+
+
 def test_existing_dataset_without_resume_is_refused_and_untouched(recorded):
     root, _ = recorded
     with pytest.raises(FileExistsError, match="resume=True"):

@@ -5,6 +5,12 @@
 - ``fast_record_rtf_480x640``: seconds of robot time recorded per wall second by
   :func:`course_lib.record.record_demonstrations` (front + wrist cameras, H.264 video encoding,
   the per-episode save included);
+- ``fast_record_save_s_per_episode``: the part of that time spent saving each episode (LeRobot's
+  save, finalize and reopen), which does not overlap with rendering or encoding;
+- ``fast_record_cpu_ms_per_frame``: CPU time of all the recorder's threads (control loop, the
+  renderer's, the video encoders') per recorded frame. On ``cpus`` cores the real-time factor
+  cannot exceed ``cpus * 1000 / fps / cpu_ms_per_frame``; compare it with the load average
+  (``load_1min``, taken before the run) to tell a slow recorder from a busy machine;
 - ``lerobot_record_rtf_480x640``: the same for ``lerobot-record`` with the simulator plugins.
   It paces itself at the dataset's fps, so 1.0 is its ceiling; its start-up cost is measured by a
   run that records zero episodes and subtracted.
@@ -13,6 +19,8 @@
 from __future__ import annotations
 
 import argparse
+import os
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -28,9 +36,14 @@ def main(argv: list[str]) -> int:
     args = _parse(argv)
     with tempfile.TemporaryDirectory() as scratch:
         scratch = Path(scratch)
+        print(f"cpus={os.cpu_count()}")
+        print(f"load_1min={os.getloadavg()[0]:.2f}")
+        cpu_start = _cpu_s()
         fast = record_demonstrations(RecordConfig(root=scratch / "fast", num_episodes=args.episodes,
                                                   perturbation_rate=0.0), progress=False)
         print(f"fast_record_rtf_480x640={fast.realtime_factor:.2f}", flush=True)
+        print(f"fast_record_save_s_per_episode={fast.save_s / fast.kept:.2f}")
+        print(f"fast_record_cpu_ms_per_frame={(_cpu_s() - cpu_start) * 1000 / fast.frames:.1f}")
         startup_s = _time_lerobot_record(scratch / "empty", 0, args.episode_time_s)
         wall_s = _time_lerobot_record(scratch / "paced", args.episodes, args.episode_time_s)
         paced = load_local_dataset(scratch / "paced")
@@ -39,6 +52,12 @@ def main(argv: list[str]) -> int:
         print(f"lerobot_record_startup_s={startup_s:.1f}")
         print(f"episodes={args.episodes}")
     return 0
+
+
+def _cpu_s() -> float:
+    """CPU seconds of this process, all threads (the encoders and the renderer run in their own)."""
+    usage = resource.getrusage(resource.RUSAGE_SELF)
+    return usage.ru_utime + usage.ru_stime
 
 
 def _time_lerobot_record(root: Path, episodes: int, episode_time_s: float) -> float:

@@ -3,9 +3,15 @@
 ``lerobot-record --robot.type=so100_sim ...`` builds this class exactly as it builds the real
 ``so100_follower``: it reads ``observation_features``/``action_features`` to lay out the dataset,
 calls ``get_observation()`` and ``send_action()`` once per frame, and reads ``self.cameras``. The
-only differences a learner meets are that ``connect()`` starts a MuJoCo scene instead of opening a
-serial port, and that each ``send_action()`` advances simulated time by one frame (``1/fps``), so
-the loop's wall-clock pacing decides how fast the simulation runs.
+only difference a learner meets is that ``connect()`` starts a MuJoCo scene instead of opening a
+serial port.
+
+Like a real arm, the simulated one moves in real time (``real_time=True``, the default): each
+``send_action()`` advances the physics by the wall time since the previous one, in whole frames.
+A record loop that falls behind its fps (a busy CPU) then records fewer frames of the same motion,
+instead of slowing the world down, so an episode of ``episode_time_s`` seconds holds a whole
+demonstration at any loop rate. The course's fast recorder sets ``real_time=False``: one frame
+per call, as fast as the CPU allows.
 
 Teleoperators that live in the same process (the scripted "virtual leader arm") find the running
 simulation by name through :func:`running_session`; a real leader arm would instead be a second
@@ -14,6 +20,9 @@ USB device.
 
 from __future__ import annotations
 
+import logging
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -28,6 +37,12 @@ from course_lib.sim import CAMERAS, CUBE_COLORS, SO100Sim
 from course_lib.sim.units import FEATURE_NAMES, clip_to_limits
 
 DEFAULT_FPS = 30
+MAX_CATCH_UP_S = 0.2
+"""Most simulated time one ``send_action`` may catch up after a stall of the loop.
+
+A longer stall slows the simulated world down instead: the arm then never moves further between
+two recorded frames than it does in 0.2 s (about 25 degrees at the expert's fastest), so a bigger
+jump in a recording is a scene that was re-laid, not motion (``course_lib.datasets`` checks it)."""
 
 
 @CameraConfig.register_subclass("so100_sim_camera")
@@ -96,12 +111,17 @@ class SO100SimRobotConfig(RobotConfig):
 
     cube_color: str = "red"
     """The cube the task is about; the scene always holds every colour, so the other is a distractor."""
-    seed: int = 0
-    """Scene ``k`` of a session (episode ``k``) is randomised with ``seed + k``: recordings are reproducible."""
+    seed: int | None = None
+    """Scene ``k`` of a session is randomised with ``seed + k``. ``None`` draws a fresh seed at every
+    connect (and logs it), so a resumed recording gets new scenes instead of repeating the first ones;
+    pass the logged ``--robot.seed`` to replay a session exactly."""
     session: str = "so100_sim"
     """Name under which in-process teleoperators find this arm's simulation."""
     fps: int = DEFAULT_FPS
-    """Frames per second of the control loop: each ``send_action`` advances ``1/fps`` seconds."""
+    """Frames per second of the control loop; one frame is ``1/fps`` seconds of simulated time."""
+    real_time: bool = True
+    """Advance the physics by the wall time between ``send_action`` calls (whole frames, at least one).
+    ``False``: exactly one frame per call, for loops that run faster than real time."""
     max_relative_target: float | None = None
     """Largest per-step joint change in degrees, as on the real arm; ``None`` disables the cap."""
     cameras: dict[str, CameraConfig] = field(default_factory=default_cameras)
@@ -123,6 +143,8 @@ class SimSession:
     cube_color: str
     seed: int
     scenes: int = 0
+    clock: Callable[[], float] = time.perf_counter
+    """The wall clock robot and leaders share (``lerobot-record``'s own); tests substitute a fake one."""
 
     def new_scene(self) -> None:
         """Lay out a fresh, randomised scene: what a person does between two real recordings."""
@@ -158,6 +180,8 @@ class SO100SimRobot(Robot):
         }
         self.session: SimSession | None = None
         self.clipped_actions = 0
+        self._last_send: float | None = None
+        self._owed_s = 0.0
 
     @property
     def observation_features(self) -> dict[str, Any]:
@@ -185,12 +209,21 @@ class SO100SimRobot(Robot):
     def connect(self, calibrate: bool = True) -> None:
         if self.is_connected:
             raise DeviceAlreadyConnectedError(f"{self} is already connected")
-        self.session = SimSession(SO100Sim(), self.config.cube_color, self.config.seed)
+        self.session = SimSession(SO100Sim(), self.config.cube_color, self._scene_seed())
         self.session.new_scene()
+        self._last_send, self._owed_s = None, 0.0
         for camera in self.cameras.values():
             camera.attach(self.session.sim)
             camera.connect()
         _SESSIONS[self.config.session] = self.session
+
+    def _scene_seed(self) -> int:
+        """The configured seed, or a fresh one that is logged so the session can be replayed."""
+        if self.config.seed is not None:
+            return self.config.seed
+        seed = int(np.random.default_rng().integers(2**31))
+        logging.info(f"so100_sim: scenes of this session are seeded from {seed}; replay them with --robot.seed={seed}")
+        return seed
 
     @property
     def sim(self) -> SO100Sim:
@@ -203,7 +236,7 @@ class SO100SimRobot(Robot):
         return {**joints, **{key: cam.read() for key, cam in self.cameras.items()}}
 
     def send_action(self, action: dict[str, Any]) -> dict[str, float]:
-        """Command joint targets for one frame and advance the simulation by ``1/fps``.
+        """Command joint targets and advance the simulation by the frames due (see ``real_time``).
 
         Returns the action actually applied (after the relative-step cap and the joint limits),
         which is what LeRobot records.
@@ -219,8 +252,26 @@ class SO100SimRobot(Robot):
             )
         target = np.array([goal[name] for name in FEATURE_NAMES])
         self.clipped_actions += self.sim.apply_action(target)
-        self.sim.advance(1.0 / self.config.fps)
+        self.sim.advance(self._frames_due() / self.config.fps)
         return dict(zip(FEATURE_NAMES, clip_to_limits(target)[0].tolist()))
+
+    def _frames_due(self) -> int:
+        """Whole frames of wall time since the previous call, carrying the rest to the next one.
+
+        An on-time loop gets exactly one frame per call and a loop at 12.8 Hz about 2.3, so the
+        simulated world keeps pace with the wall clock; a stall catches up at most
+        ``MAX_CATCH_UP_S``. At least one frame, so every command has an effect.
+        """
+        now = self.session.clock()
+        if not self.config.real_time or self._last_send is None:
+            self._last_send = now
+            return 1
+        frame_s = 1.0 / self.config.fps
+        owed = min(self._owed_s + now - self._last_send, MAX_CATCH_UP_S)
+        frames = max(1, round(owed / frame_s))
+        # A loop faster than fps runs ahead by at most half a frame: no debt a later stall must repay.
+        self._owed_s, self._last_send = max(owed - frames * frame_s, -frame_s / 2), now
+        return frames
 
     def disconnect(self) -> None:
         if not self.is_connected:
