@@ -19,6 +19,7 @@ from pathlib import Path
 
 from packaging.requirements import Requirement
 
+from course_lib import cli
 from course_lib.config import CourseConfig, load_config
 
 DISTRIBUTION = "so100-course"
@@ -214,8 +215,15 @@ def report(results: list[CheckResult]) -> bool:
     return not failed
 
 
-def main() -> int:
+def _main(argv: list[str]) -> int:
+    cli.parser("Check that this machine can run the course; exit 1 when a required check fails.",
+               prog="python -m course_lib.doctor").parse_args(argv)
     return 0 if report(run_checks()) else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m course_lib.doctor``; a bad setting (e.g. ``COURSE_SCALE``) prints one line, exit 2."""
+    return cli.run(_main, argv)
 
 
 if __name__ == "__main__":

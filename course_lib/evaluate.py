@@ -20,16 +20,16 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import torch
-from lerobot.envs import close_envs, make_env, make_env_pre_post_processors
-from lerobot.configs.policies import PreTrainedConfig
-from lerobot.policies import get_policy_class, make_pre_post_processors
-from lerobot.scripts.lerobot_eval import eval_policy, rollout
-from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES, PRETRAINED_MODEL_DIR
 
-from course_lib.envs import SO100SimEnvConfig
+from course_lib import cli
+
+# LeRobot, torch and the simulator are imported inside the functions that use them: importing them
+# takes 10-15 s, which `python -m course_lib.evaluate --help` or a mistyped argument should not wait for.
 
 DEFAULT_START_SEED = 10_000
+PRETRAINED_MODEL_DIR = "pretrained_model"  # lerobot.utils.constants.PRETRAINED_MODEL_DIR
+CHECKPOINT_LINKS = ("best", "last")
+"""Where a run folder keeps its model: ``best`` (course_lib.train) first, else ``last`` (``lerobot-train``)."""
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -67,15 +67,30 @@ class EvalResult:
 
 
 def resolve_checkpoint(path: Path) -> Path:
-    """Accept a run folder, a checkpoint folder (``best``, ``000500``) or its ``pretrained_model``."""
+    """Accept a run folder, a checkpoint folder (``best``, ``000500``) or its ``pretrained_model``.
+
+    A run folder of ``course_lib.train`` gives its ``best`` checkpoint; one of ``lerobot-train``
+    (``outputs/train/...``) has no ``best``, only ``last``, which is then what is evaluated.
+    """
     path = Path(path)
-    for candidate in (path / "checkpoints" / "best" / PRETRAINED_MODEL_DIR, path / PRETRAINED_MODEL_DIR, path):
+    run_checkpoints = [path / "checkpoints" / link / PRETRAINED_MODEL_DIR for link in CHECKPOINT_LINKS]
+    for candidate in (*run_checkpoints, path / PRETRAINED_MODEL_DIR, path):
         if (candidate / "config.json").is_file():
             return candidate
     raise FileNotFoundError(
-        f"No trained policy under {path}: expected <run>/checkpoints/best/{PRETRAINED_MODEL_DIR}/config.json. "
-        "Train one with course_lib.train first, or pass the checkpoint folder itself."
+        f"No trained policy under {path}: expected <run>/checkpoints/best/{PRETRAINED_MODEL_DIR}/config.json "
+        f"(course_lib.train) or <run>/checkpoints/last/{PRETRAINED_MODEL_DIR}/config.json (lerobot-train). "
+        "Train one first, or pass the checkpoint folder itself."
     )
+
+
+def check_episode_counts(n_episodes: int, n_videos: int = 0) -> None:
+    """Refuse impossible counts at once, not after loading the model (or running every episode)."""
+    if n_episodes < 1:
+        raise ValueError(f"The number of episodes must be at least 1, got {n_episodes}: a success rate "
+                         "needs at least one episode (use 100 for a number worth comparing).")
+    if n_videos < 0:
+        raise ValueError(f"The number of videos must be 0 or more, got {n_videos}.")
 
 
 def load_policy(checkpoint: Path, device: str = "cpu", n_action_steps: int | None = None):
@@ -84,6 +99,9 @@ def load_policy(checkpoint: Path, device: str = "cpu", n_action_steps: int | Non
     ``n_action_steps`` changes how many actions of each predicted chunk run before the policy looks
     at the scene again: an inference setting, so a trained policy can be evaluated with several.
     """
+    from lerobot.configs.policies import PreTrainedConfig
+    from lerobot.policies import get_policy_class, make_pre_post_processors
+
     model_dir = resolve_checkpoint(checkpoint)
     policy_config = PreTrainedConfig.from_pretrained(model_dir)
     if n_action_steps is not None:
@@ -103,9 +121,13 @@ def load_policy(checkpoint: Path, device: str = "cpu", n_action_steps: int | Non
     return policy, preprocessor, postprocessor
 
 
-def env_config_for(policy, cube_color: str = "red", episode_length: int = 300) -> SO100SimEnvConfig:
-    """An env that provides what the policy was trained on: its cameras, at their size, and the
-    privileged cube poses if the policy reads ``observation.environment_state``."""
+def env_config_for(policy, cube_color: str = "red", episode_length: int = 300):
+    """An env (``SO100SimEnvConfig``) that provides what the policy was trained on: its cameras, at
+    their size, and the privileged cube poses if the policy reads ``observation.environment_state``."""
+    from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES
+
+    from course_lib.envs import SO100SimEnvConfig
+
     image_shapes = {name.removeprefix(f"{OBS_IMAGES}."): feature.shape
                     for name, feature in policy.config.input_features.items() if name.startswith(OBS_IMAGES)}
     cameras = tuple(image_shapes) or ("front",)  # the env always renders one camera
@@ -126,7 +148,9 @@ def per_step_bars_hidden():
         yield
 
 
-def _vector_env(env_config: SO100SimEnvConfig):
+def _vector_env(env_config):
+    from lerobot.envs import make_env
+
     envs = make_env(env_config, n_envs=1)
     return envs, next(iter(next(iter(envs.values())).values()))
 
@@ -143,6 +167,11 @@ def evaluate(
     n_action_steps: int | None = None,
 ) -> EvalResult:
     """Run ``n_episodes`` seeded episodes with LeRobot's ``eval_policy``; optionally save ``n_videos`` mp4s."""
+    import torch
+    from lerobot.envs import close_envs, make_env_pre_post_processors
+    from lerobot.scripts.lerobot_eval import eval_policy
+
+    check_episode_counts(n_episodes, n_videos)
     policy, preprocessor, postprocessor = load_policy(checkpoint, device, n_action_steps)
     env_config = env_config_for(policy, cube_color, episode_length)
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_config, policy.config)
@@ -165,20 +194,61 @@ def evaluate(
 def episode_frames(
     checkpoint: Path, seed: int = DEFAULT_START_SEED, cube_color: str = "red", episode_length: int = 300,
 ) -> tuple[np.ndarray, bool]:
-    """The front-camera frames ``(T, H, W, 3)`` of one episode and whether it succeeded, for a video."""
+    """The front-camera frames ``(T, H, W, 3)`` of one episode and whether it succeeded, for a video.
+
+    The video starts on the reset scene and ends on the episode's last step (the success, or the
+    step limit), not on the next episode's scene that the vector env's auto-reset lays out.
+    """
+    import torch
+    from lerobot.envs import close_envs, make_env_pre_post_processors
+    from lerobot.scripts.lerobot_eval import rollout
+
     policy, preprocessor, postprocessor = load_policy(checkpoint)
     env_config = env_config_for(policy, cube_color, episode_length)
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_config, policy.config)
     envs, env = _vector_env(env_config)
-    frames: list[np.ndarray] = []
+    env.envs[0] = camera = first_episode_camera(env.envs[0])
     try:
         policy.reset()
         with torch.no_grad(), per_step_bars_hidden():
             data = rollout(env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor,
-                           seeds=[seed], render_callback=lambda vec_env: frames.append(vec_env.envs[0].render()))
+                           seeds=[seed])
     finally:
         close_envs(envs)
-    return np.stack(frames), bool(data["success"].any())
+    return np.stack(camera.frames), bool(data["success"].any())
+
+
+def first_episode_camera(env):
+    """Wrap one sub-env of a vector env so that it films its first episode, terminal step included.
+
+    LeRobot's vector envs auto-reset a sub-env in the same ``step`` call that ends its episode
+    (``AutoresetMode.SAME_STEP``), so a ``render_callback`` run after ``step`` already sees the
+    next episode's scene. Inside the vector env, this wrapper renders before that reset happens.
+    """
+    import gymnasium as gym
+
+    class FirstEpisodeCamera(gym.Wrapper):
+        def __init__(self, inner):
+            super().__init__(inner)
+            self.frames: list[np.ndarray] = []
+            self.resets = 0
+
+        def reset(self, **kwargs):
+            result = self.env.reset(**kwargs)
+            self.resets += 1
+            self._film()
+            return result
+
+        def step(self, action):
+            result = self.env.step(action)
+            self._film()
+            return result
+
+        def _film(self) -> None:
+            if self.resets == 1:
+                self.frames.append(self.env.render())
+
+    return FirstEpisodeCamera(env)
 
 
 def plot_success_rates(results: dict[str, EvalResult]):
@@ -201,20 +271,23 @@ def plot_success_rates(results: dict[str, EvalResult]):
     return fig
 
 
-def main(argv: list[str] | None = None) -> int:
-    import argparse
-
-    parser = argparse.ArgumentParser(description="Success rate of a trained policy in the SO-100 simulator.")
-    parser.add_argument("checkpoint", type=Path, help="run folder, checkpoint folder or pretrained_model")
-    parser.add_argument("--episodes", type=int, default=100)
+def _main(argv: list[str]) -> int:
+    parser = cli.parser("Success rate of a trained policy in the SO-100 simulator.", prog="python -m course_lib.evaluate")
+    parser.add_argument("checkpoint", type=Path,
+                        help="run folder (course_lib.train or lerobot-train), checkpoint folder or pretrained_model")
+    parser.add_argument("--episodes", type=cli.at_least(1), default=100)
     parser.add_argument("--start-seed", type=int, default=DEFAULT_START_SEED)
     parser.add_argument("--cube-color", default="red")
     parser.add_argument("--videos-dir", type=Path)
-    parser.add_argument("--videos", type=int, default=0)
-    parser.add_argument("--threads", type=int)
-    parser.add_argument("--n-action-steps", type=int, help="actions run per predicted chunk (default: as trained)")
+    parser.add_argument("--videos", type=cli.at_least(0), default=0)
+    parser.add_argument("--threads", type=cli.at_least(1))
+    parser.add_argument("--n-action-steps", type=cli.at_least(1),
+                        help="actions run per predicted chunk (default: as trained)")
     args = parser.parse_args(argv)
+    resolve_checkpoint(args.checkpoint)  # a wrong path fails before the 10 s of imports
     if args.threads:
+        import torch
+
         torch.set_num_threads(args.threads)
     result = evaluate(args.checkpoint, args.episodes, args.start_seed, args.cube_color,
                       videos_dir=args.videos_dir, n_videos=args.videos, n_action_steps=args.n_action_steps)
@@ -222,6 +295,11 @@ def main(argv: list[str] | None = None) -> int:
     print(json.dumps({"successes": sum(result.successes), "n": len(result.successes),
                       "success_rate": result.success_rate, "interval": result.interval}))
     return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m course_lib.evaluate <run> [--episodes N] ...``; errors print one line, exit 2."""
+    return cli.run(_main, argv)
 
 
 if __name__ == "__main__":

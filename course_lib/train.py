@@ -36,43 +36,32 @@ checkpoints.
 
 from __future__ import annotations
 
-import argparse
 import json
 import logging
 import math
 import shutil
+import statistics
 import time
+from collections import deque
 from collections.abc import Callable, Iterator
-from dataclasses import asdict, dataclass, field, replace
+from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import numpy as np
-import torch
-from lerobot.common.train_utils import (
-    get_step_checkpoint_dir,
-    load_training_state,
-    save_checkpoint,
-)
-from lerobot.configs import FeatureType, NormalizationMode
-from lerobot.configs.default import DatasetConfig, WandBConfig
-from lerobot.configs.train import TrainPipelineConfig
-from lerobot.datasets import EpisodeAwareSampler, LeRobotDataset, compute_sampler_state
-from lerobot.datasets.factory import resolve_delta_timestamps
-from lerobot.optim.factory import make_optimizer_and_scheduler
-from lerobot.optim.optimizers import AdamWConfig
-from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
-from lerobot.policies import make_policy, make_policy_config, make_pre_post_processors
-from lerobot.scripts.lerobot_train import update_policy
-from lerobot.utils.constants import CHECKPOINTS_DIR, LAST_CHECKPOINT_LINK, PRETRAINED_MODEL_DIR, TRAINING_STATE_DIR
-from lerobot.utils.feature_utils import dataset_to_policy_features
-from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
-from lerobot.utils.random_utils import set_seed
-from safetensors.torch import load_model
-from tqdm.auto import tqdm
 
+from course_lib import cli
 from course_lib.config import SCALES, SIZES
-from course_lib.datasets import Split, load_local_dataset, load_split, save_split, split_episodes, split_path
+
+if TYPE_CHECKING:
+    import torch
+    from lerobot.datasets import LeRobotDataset
+    from lerobot.utils.logging_utils import MetricsTracker
+
+    from course_lib.datasets import Split
+
+# LeRobot and torch are imported inside the functions that use them: importing them takes 10-15 s,
+# which `python -m course_lib.train --help` or a mistyped option should not wait for.
 
 log = logging.getLogger(__name__)
 
@@ -80,9 +69,18 @@ PolicyType = Literal["act", "diffusion"]
 BEST_CHECKPOINT_LINK = "best"
 COURSE_CONFIG_FILE = "course_train_config.json"
 PROGRESS_FILE = "course_progress.json"
-GRAD_NORM_WARNING = 10.0
-RESUME_MAY_CHANGE = ("max_steps_this_run", "num_workers", "threads", "wandb", "device", "mixed_precision")
-"""Fields that do not change what is learned, so a resumed run may set them differently."""
+GRAD_SPIKE_FACTOR = 10.0
+"""A gradient norm this many times the median of the last ``GRAD_NORM_WINDOW`` steps is worth a warning.
+
+Not a fixed threshold: ACT trained from scratch at lr 1e-4 has norms (before clipping) of ≈ 500 at
+step 1 and still 10-25 after 300 steps while its loss falls steadily, so clipping at 10 is active
+nearly every step, and harmless (Adam's step barely depends on the gradient's scale). What signals
+trouble is a sudden jump compared with the run's own recent norms."""
+GRAD_NORM_WINDOW = 100
+RESUME_MAY_CHANGE = ("max_steps_this_run", "num_workers", "threads", "wandb", "device", "mixed_precision",
+                     "output_dir")
+"""Fields that do not change what is learned, so a resumed run may set them differently. ``output_dir``
+is where the saved config was found, so it is the same run wherever the folder was copied to."""
 
 
 # ── Configuration ───────────────────────────────────────────────────────────────────────────
@@ -215,6 +213,8 @@ class TrainResult:
 
 def load_or_make_split(dataset: LeRobotDataset, config: TrainConfig) -> Split:
     """The dataset's saved episode split, or a new one saved next to it so every run shares it."""
+    from course_lib.datasets import load_split, save_split, split_episodes, split_path
+
     path = split_path(dataset)
     if path.is_file():
         return load_split(path)
@@ -225,6 +225,8 @@ def load_or_make_split(dataset: LeRobotDataset, config: TrainConfig) -> Split:
 
 def check_split(split: Split, dataset: LeRobotDataset, config: TrainConfig) -> None:
     """Refuse a split of other episodes, or a validation set too small for a meaningful loss."""
+    from course_lib.datasets import split_path
+
     if sorted(split.train + split.val) != list(range(dataset.num_episodes)):
         raise ValueError(
             f"The split in {split_path(dataset)} covers {len(split.train) + len(split.val)} episodes, but the "
@@ -248,6 +250,8 @@ def check_split(split: Split, dataset: LeRobotDataset, config: TrainConfig) -> N
 
 def select_input_features(policy_config, dataset: LeRobotDataset, wanted: tuple[str, ...] | None) -> None:
     """Give the policy exactly the requested observation features, or say which ones are missing."""
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
     if wanted is None:
         return  # make_policy takes every observation feature of the dataset
     available = dataset_to_policy_features(dataset.meta.features)
@@ -269,6 +273,9 @@ def check_inputs_vary(policy_config, dataset: LeRobotDataset) -> None:
     training sees exactly 0 while the slightest change at test time (a bumped cube, sensor noise)
     arrives as an input of a million. The policy then behaves arbitrarily.
     """
+    from lerobot.configs import FeatureType, NormalizationMode
+    from lerobot.utils.feature_utils import dataset_to_policy_features
+
     mapping = policy_config.normalization_mapping
     inputs = policy_config.input_features or {  # None selected: make_policy will take them all
         name: feature for name, feature in dataset_to_policy_features(dataset.meta.features).items()
@@ -288,15 +295,39 @@ def check_inputs_vary(policy_config, dataset: LeRobotDataset) -> None:
             )
 
 
-def episode_dataset(config: TrainConfig, episodes: list[int], delta_timestamps: dict) -> LeRobotDataset:
-    return LeRobotDataset(
+def unread_videos(policy_config, dataset: LeRobotDataset) -> list[str]:
+    """Camera videos of the dataset that the policy does not read (none when it reads everything)."""
+    if not policy_config.input_features:  # no selection: make_policy takes every feature
+        return []
+    return [key for key in dataset.meta.video_keys if key not in policy_config.input_features]
+
+
+def episode_dataset(config: TrainConfig, episodes: list[int], delta_timestamps: dict,
+                    skip_videos: list[str] = ()) -> LeRobotDataset:
+    """The frames of ``episodes``, without decoding the videos in ``skip_videos``.
+
+    LeRobotDataset 0.6.1 decodes every video its metadata lists for each sample, read or not:
+    for a state-only policy two camera videos, ≈ 19 ms per sample against ≈ 0.24 ms for the rest
+    of the row. This dataset's own copy of the metadata therefore lists only the videos the policy
+    reads (the files, the full dataset's metadata and its statistics are untouched).
+    """
+    from lerobot.datasets import LeRobotDataset
+
+    dataset = LeRobotDataset(
         config.repo_id or f"local/{Path(config.dataset_root).name}", root=config.dataset_root,
-        episodes=episodes, delta_timestamps=delta_timestamps, return_uint8=True,
+        episodes=episodes, return_uint8=True,
+        delta_timestamps={key: value for key, value in (delta_timestamps or {}).items() if key not in skip_videos}
+        or None,
     )
+    info = dataset.meta.info
+    info.features = {key: value for key, value in info.features.items() if key not in skip_videos}
+    return dataset
 
 
 def spread_subset(dataset: LeRobotDataset, max_frames: int) -> torch.utils.data.Dataset:
     """At most ``max_frames`` frames evenly spaced over the dataset: every held-out episode counts."""
+    import torch
+
     if len(dataset) <= max_frames:
         return dataset
     indices = np.linspace(0, len(dataset) - 1, max_frames).round().astype(int).tolist()
@@ -305,6 +336,8 @@ def spread_subset(dataset: LeRobotDataset, max_frames: int) -> torch.utils.data.
 
 def images_to_float(batch: dict, camera_keys: list[str]) -> dict:
     """uint8 frames (cheap to load) → float in [0, 1], what the policies' normalisers expect."""
+    import torch
+
     for key in camera_keys:
         if key in batch and batch[key].dtype == torch.uint8:
             batch[key] = batch[key].to(torch.float32) / 255.0
@@ -332,6 +365,10 @@ def policy_config_for(config: TrainConfig, device: str):
     which suits fine-tuning ImageNet weights; a backbone that starts from random weights must learn
     most, so here it gets the same learning rate as the rest of the model.
     """
+    from lerobot.configs import FeatureType
+    from lerobot.policies import make_policy_config
+
+    check_policy_options(config.policy, config.policy_options)
     options = {name: tuple(value) if isinstance(value, list) else value
                for name, value in config.policy_options.items()}
     if config.policy == "act":
@@ -343,9 +380,37 @@ def policy_config_for(config: TrainConfig, device: str):
     return policy_config
 
 
-def pipeline_config(config: TrainConfig, policy_config, train_episodes: list[int]) -> TrainPipelineConfig:
+def check_policy_options(policy: str, options: dict[str, Any]) -> None:
+    """Refuse a ``policy_options`` key that LeRobot's policy config does not have, naming close matches.
+
+    Without this a typo reaches the config's constructor and ends in a bare ``TypeError``.
+    """
+    import difflib
+
+    from lerobot.configs.policies import PreTrainedConfig
+
+    config_class = PreTrainedConfig.get_choice_class(policy)
+    known = sorted(item.name for item in fields(config_class) if item.init)
+    problems = []
+    for name in options:
+        if name not in known:
+            close = difflib.get_close_matches(name, known, n=3)
+            problems.append(f"{name!r}" + (f" (did you mean {' or '.join(map(repr, close))}?)" if close else ""))
+    if problems:
+        raise ValueError(
+            f"Unknown {policy} policy option {', '.join(problems)}. The options are the fields of LeRobot's "
+            f"{config_class.__name__}: {', '.join(known)}."
+        )
+
+
+def pipeline_config(config: TrainConfig, policy_config, train_episodes: list[int]):
     """The ``lerobot-train`` config equivalent to ours: saved with every checkpoint, so the
     checkpoint is a normal LeRobot checkpoint (``lerobot-eval --policy.path=...`` loads it)."""
+    from lerobot.configs.default import DatasetConfig, WandBConfig
+    from lerobot.configs.train import TrainPipelineConfig
+    from lerobot.optim.optimizers import AdamWConfig
+    from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+
     return TrainPipelineConfig(
         dataset=DatasetConfig(repo_id=config.repo_id or f"local/{Path(config.dataset_root).name}",
                               root=str(config.dataset_root), episodes=train_episodes),
@@ -384,13 +449,24 @@ def make_accelerator(config: TrainConfig):
 
 
 def checkpoints_dir(output_dir: Path) -> Path:
+    from lerobot.utils.constants import CHECKPOINTS_DIR
+
     return Path(output_dir) / CHECKPOINTS_DIR
+
+
+def comparable(saved_config: dict) -> dict:
+    """A saved config with the dataset named by its folder, not by the absolute path it had.
+
+    A teacher prepares a workspace and copies it to each learner's machine, at another path; the
+    dataset is still the same one (``check_split`` refuses one whose episodes changed).
+    """
+    return {**saved_config, "dataset_root": Path(saved_config["dataset_root"]).name}
 
 
 def check_same_config(config: TrainConfig, output_dir: Path) -> None:
     """Resuming is only honest with the config that wrote the checkpoints."""
-    saved = json.loads((Path(output_dir) / COURSE_CONFIG_FILE).read_text())
-    current = config.to_json()
+    saved = comparable(json.loads((Path(output_dir) / COURSE_CONFIG_FILE).read_text()))
+    current = comparable(config.to_json())
     differing = [name for name in current if name not in RESUME_MAY_CHANGE and saved.get(name) != current[name]]
     if differing:
         details = "; ".join(f"{name}: saved {saved.get(name)!r}, now {current[name]!r}" for name in differing)
@@ -401,11 +477,15 @@ def check_same_config(config: TrainConfig, output_dir: Path) -> None:
 
 
 def save_progress(checkpoint_dir: Path, stopper: EarlyStopping, train_losses: list) -> None:
+    from lerobot.utils.constants import TRAINING_STATE_DIR
+
     state = {**asdict(stopper), "train_losses": train_losses}
     (checkpoint_dir / TRAINING_STATE_DIR / PROGRESS_FILE).write_text(json.dumps(state))
 
 
 def load_progress(checkpoint_dir: Path) -> tuple[EarlyStopping, list[tuple[int, float]]]:
+    from lerobot.utils.constants import TRAINING_STATE_DIR
+
     state = json.loads((checkpoint_dir / TRAINING_STATE_DIR / PROGRESS_FILE).read_text())
     train_losses = [tuple(pair) for pair in state.pop("train_losses")]
     stopper = EarlyStopping(**state)
@@ -429,6 +509,8 @@ def link(checkpoint_dir: Path, name: str) -> None:
 
 def prune_checkpoints(folder: Path) -> None:
     """Keep only the ``best`` and ``last`` step folders: checkpoints with optimizer state are large."""
+    from lerobot.utils.constants import LAST_CHECKPOINT_LINK
+
     keep = {(folder / name).resolve() for name in (BEST_CHECKPOINT_LINK, LAST_CHECKPOINT_LINK)
             if (folder / name).exists()}
     for step_dir in folder.iterdir():
@@ -439,12 +521,13 @@ def prune_checkpoints(folder: Path) -> None:
 # ── Training ────────────────────────────────────────────────────────────────────────────────
 
 
-@torch.no_grad()
 def validation_loss(policy, loader, preprocessor, camera_keys: list[str], accelerator) -> float:
     """Mean loss on held-out episodes, computed the way ``lerobot-train`` does (eval mode, no grad)."""
+    import torch
+
     policy.eval()
     losses = []
-    with accelerator.autocast():
+    with torch.no_grad(), accelerator.autocast():
         for batch in loader:
             loss, _ = policy.forward(preprocessor(images_to_float(batch, camera_keys)))
             losses.append(loss.item())
@@ -454,6 +537,8 @@ def validation_loss(policy, loader, preprocessor, camera_keys: list[str], accele
 
 
 def _tracker(config: TrainConfig, dataset: LeRobotDataset, step: int, accelerator) -> MetricsTracker:
+    from lerobot.utils.logging_utils import AverageMeter, MetricsTracker
+
     meters = {
         "loss": AverageMeter("loss", ":.3f", reduction="mean"),
         "grad_norm": AverageMeter("grdn", ":.3f"),
@@ -465,6 +550,17 @@ def _tracker(config: TrainConfig, dataset: LeRobotDataset, step: int, accelerato
                           initial_step=step, accelerator=accelerator)
 
 
+def gradient_spike(grad_norm: float, recent: deque[float]) -> float | None:
+    """The recent median when ``grad_norm`` is a spike above it (see ``GRAD_SPIKE_FACTOR``), else None.
+
+    Needs a fifth of the window as history: the first steps' norms fall fast and are no baseline.
+    """
+    if len(recent) < recent.maxlen // 5:
+        return None
+    median = statistics.median(recent)
+    return median if 0 < median and grad_norm > GRAD_SPIKE_FACTOR * median else None
+
+
 class Run:
     """The state of one training run: the LeRobot objects plus our bookkeeping.
 
@@ -473,6 +569,18 @@ class Run:
     """
 
     def __init__(self, config: TrainConfig):
+        import torch
+        from lerobot.common.train_utils import load_training_state
+        from lerobot.datasets import EpisodeAwareSampler, compute_sampler_state
+        from lerobot.datasets.factory import resolve_delta_timestamps
+        from lerobot.optim.factory import make_optimizer_and_scheduler
+        from lerobot.policies import make_policy, make_pre_post_processors
+        from lerobot.utils.constants import LAST_CHECKPOINT_LINK, PRETRAINED_MODEL_DIR
+        from lerobot.utils.random_utils import set_seed
+        from safetensors.torch import load_model
+
+        from course_lib.datasets import load_local_dataset
+
         self.config = config
         if config.threads:
             torch.set_num_threads(config.threads)
@@ -484,25 +592,27 @@ class Run:
         if self.resuming:
             check_same_config(config, config.output_dir)
 
+        self.policy_config = policy_config_for(config, self.accelerator.device.type)
         full = load_local_dataset(Path(config.dataset_root), config.repo_id)
         self.split = load_or_make_split(full, config)
         check_split(self.split, full, config)
-        self.policy_config = policy_config_for(config, self.accelerator.device.type)
         select_input_features(self.policy_config, full, config.features)
         check_inputs_vary(self.policy_config, full)
         self.camera_keys = full.meta.camera_keys
         self.lerobot_config = pipeline_config(config, self.policy_config, self.split.train)
 
         delta_timestamps = resolve_delta_timestamps(self.policy_config, full.meta)
-        self.train_set = episode_dataset(config, self.split.train, delta_timestamps)
-        val_set = spread_subset(episode_dataset(config, self.split.val, delta_timestamps), config.max_val_frames)
+        skip = unread_videos(self.policy_config, full)
+        self.train_set = episode_dataset(config, self.split.train, delta_timestamps, skip)
+        val_set = spread_subset(episode_dataset(config, self.split.val, delta_timestamps, skip), config.max_val_frames)
         self.policy = make_policy(self.policy_config, ds_meta=full.meta)
         self.preprocessor, self.postprocessor = make_pre_post_processors(
             self.policy_config, dataset_stats=full.meta.stats)
         self.optimizer, self.scheduler = make_optimizer_and_scheduler(self.lerobot_config, self.policy)
 
         self.step = 0
-        self.quiet_until = 0  # one gradient-norm warning per evaluation window, not one per step
+        self.recent_grad_norms: deque[float] = deque(maxlen=GRAD_NORM_WINDOW)
+        self.quiet_until = 0  # at most one gradient-spike warning per evaluation window
         self.stopper = EarlyStopping(patience=config.patience)
         self.train_losses: list[tuple[int, float]] = []
         if self.resuming:
@@ -563,6 +673,8 @@ class Run:
         the validation loss measures: for ACT the training loss also holds the VAE's KL term
         (× ``kl_weight``), which inference does not use, so only ``l1_loss`` compares with validation.
         """
+        from lerobot.scripts.lerobot_train import update_policy  # looked up per call: tests replace it
+
         start = time.perf_counter()
         batch = self.preprocessor(images_to_float(next(self.batches), self.camera_keys))
         data_s = time.perf_counter() - start
@@ -574,12 +686,19 @@ class Run:
         loss, grad_norm = self.tracker.loss.val, self.tracker.grad_norm.val
         action_loss = float((outputs or {}).get("l1_loss", loss))
         self.log({"loss": loss, "action_loss": action_loss, "grad_norm": grad_norm, "lr": self.tracker.lr.val})
-        if grad_norm > GRAD_NORM_WARNING and self.is_main and self.step >= self.quiet_until:
-            log.warning("step %d: gradient norm %.1f > %.0f (clipped to %.0f); common early on, but if it "
-                        "persists, lower the lr. (Next warning after %d steps.)", self.step, grad_norm,
-                        GRAD_NORM_WARNING, self.config.grad_clip_norm, self.config.eval_every)
-            self.quiet_until = self.step + self.config.eval_every
+        self.warn_on_gradient_spike(grad_norm)
         return loss, action_loss, grad_norm, data_s
+
+    def warn_on_gradient_spike(self, grad_norm: float) -> None:
+        """Warn (at most once per evaluation window) when the gradient norm jumps far above its recent level."""
+        median = gradient_spike(grad_norm, self.recent_grad_norms)
+        self.recent_grad_norms.append(grad_norm)
+        if median is not None and self.is_main and self.step >= self.quiet_until:
+            log.warning("step %d: gradient norm %.1f is %.0f× the recent median %.1f (clipped to %g). A single "
+                        "spike is harmless; if the loss jumps or keeps rising afterwards, lower the lr (now %g).",
+                        self.step, grad_norm, grad_norm / median, median, self.config.grad_clip_norm,
+                        self.config.lr)
+            self.quiet_until = self.step + self.config.eval_every
 
     def evaluate_and_checkpoint(self) -> None:
         """Validation loss, then a LeRobot checkpoint; ``best`` follows the lowest validation loss."""
@@ -591,6 +710,9 @@ class Run:
 
     def checkpoint(self, is_best: bool = False) -> None:
         """Write ``checkpoints/<step>`` in LeRobot's layout plus our early-stopping state; link ``last``."""
+        from lerobot.common.train_utils import get_step_checkpoint_dir, save_checkpoint
+        from lerobot.utils.constants import LAST_CHECKPOINT_LINK
+
         if self.is_main:
             folder = get_step_checkpoint_dir(Path(self.config.output_dir), self.config.steps, self.step)
             save_checkpoint(folder, self.step, self.lerobot_config, self.accelerator.unwrap_model(self.policy),
@@ -624,6 +746,15 @@ def nan_message(step: int, config: TrainConfig) -> str:
             "(course_lib.datasets.validate_episodes).")
 
 
+def stopped_early(stopper: EarlyStopping, step: int, config: TrainConfig) -> bool:
+    """Patience ran out *before* the last step; at the last step the run simply finished."""
+    return stopper.should_stop and step < config.steps
+
+
+def early_stop_message(stopper: EarlyStopping, config: TrainConfig) -> str:
+    return f"No better validation loss for {config.patience} evaluations; best at step {stopper.best_step}."
+
+
 def train(config: TrainConfig, on_step: Callable[[int, float], None] | None = None) -> TrainResult:
     """Train, validate every ``eval_every`` steps, stop early, and return where the best model is.
 
@@ -631,11 +762,13 @@ def train(config: TrainConfig, on_step: Callable[[int, float], None] | None = No
     ``on_step(step, loss)`` is called after each optimizer step, before any evaluation (the
     benchmark times steps with it).
     """
+    from tqdm.auto import tqdm
+
     run = Run(config)
     start, stop_reason, message = time.perf_counter(), "finished", ""
-    if run.stopper.should_stop:
+    if stopped_early(run.stopper, run.step, config):  # a rerun of a run that already stopped
         run.close()
-        return run.result("early_stopping", 0.0)
+        return run.result("early_stopping", 0.0, early_stop_message(run.stopper, config))
     budget = config.steps if config.max_steps_this_run is None else min(config.steps, run.step + config.max_steps_this_run)
     progress = tqdm(total=config.steps, initial=run.step, desc="train", disable=not run.is_main)
     while run.step < budget:
@@ -651,10 +784,8 @@ def train(config: TrainConfig, on_step: Callable[[int, float], None] | None = No
             on_step(run.step, loss)
         if run.step % config.eval_every == 0 or run.step == config.steps:
             run.evaluate_and_checkpoint()
-            if run.stopper.should_stop:
-                stop_reason = "early_stopping"
-                message = (f"No better validation loss for {config.patience} evaluations; best at step "
-                           f"{run.stopper.best_step}.")
+            if stopped_early(run.stopper, run.step, config):
+                stop_reason, message = "early_stopping", early_stop_message(run.stopper, config)
                 break
     else:
         if run.step < config.steps:
@@ -739,23 +870,40 @@ def plot_losses(result: TrainResult):
 # ── Command line ────────────────────────────────────────────────────────────────────────────
 
 
+def json_object(text: str) -> dict[str, Any]:
+    """An argparse ``type`` for ``--policy-options``: a JSON object, or a message saying how to write one."""
+    import argparse
+
+    try:
+        value = json.loads(text)
+    except json.JSONDecodeError as error:
+        raise argparse.ArgumentTypeError(
+            f"{text!r} is not valid JSON ({error.msg}); write an object with double quotes, "
+            """e.g. '{"dim_model": 64}'""") from None
+    if not isinstance(value, dict):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a JSON object; write e.g. '{{\"dim_model\": 64}}'")
+    return value
+
+
 def parse_args(argv: list[str] | None = None) -> TrainConfig:
-    parser = argparse.ArgumentParser(description="Train an ACT or Diffusion policy on a local dataset.")
+    parser = cli.parser("Train an ACT or Diffusion policy on a local dataset.", prog="python -m course_lib.train")
     parser.add_argument("--dataset-root", type=Path, required=True)
     parser.add_argument("--output-dir", type=Path, required=True)
     parser.add_argument("--policy", choices=["act", "diffusion"], default="act")
     parser.add_argument("--scale", choices=list(SCALES), default="workshop")
     parser.add_argument("--repo-id")
     parser.add_argument("--features", nargs="+", help="observation features to use (default: all)")
-    parser.add_argument("--policy-options", type=json.loads, default={},
+    parser.add_argument("--policy-options", type=json_object, default={},
                         help='JSON overrides of the policy config, e.g. \'{"dim_model": 64}\'')
-    for name, kind in (("steps", int), ("batch-size", int), ("lr", float), ("warmup-steps", int),
-                       ("grad-clip-norm", float), ("eval-every", int), ("patience", int), ("seed", int),
-                       ("num-workers", int), ("threads", int), ("max-steps-this-run", int), ("device", str),
-                       ("mixed-precision", str)):
+    positive, counts = cli.at_least(1), cli.at_least(0)
+    for name, kind in (("steps", positive), ("batch-size", positive), ("lr", float), ("warmup-steps", counts),
+                       ("grad-clip-norm", float), ("eval-every", positive), ("patience", positive), ("seed", int),
+                       ("num-workers", counts), ("threads", positive), ("max-steps-this-run", positive),
+                       ("device", str), ("mixed-precision", str)):
         parser.add_argument(f"--{name}", type=kind)
     parser.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
     args = vars(parser.parse_args(argv))
+    del args["traceback"]  # cli.run handles it
     fixed = {name: args.pop(name) for name in ("scale", "policy", "dataset_root", "output_dir")}
     overrides = {name: value for name, value in args.items() if value is not None}
     if overrides.get("features"):
@@ -763,8 +911,9 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
     return preset(fixed["scale"], fixed["policy"], fixed["dataset_root"], fixed["output_dir"], **overrides)
 
 
-def main(argv: list[str] | None = None) -> int:
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(message)s")
+def _main(argv: list[str]) -> int:
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    logging.getLogger("course_lib").setLevel(logging.INFO)  # not the dependencies' INFO chatter (PyOpenGL…)
     result = train(parse_args(argv))
     print(f"stop_reason={result.stop_reason} final_step={result.final_step} best_step={result.best_step} "
           f"best_val_loss={result.best_val_loss:.4f} best_checkpoint={result.best_checkpoint} "
@@ -772,6 +921,11 @@ def main(argv: list[str] | None = None) -> int:
     if result.message:
         print(result.message)
     return 1 if result.stop_reason == "nan_loss" else 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """``python -m course_lib.train --dataset-root ... --output-dir ...``; errors print one line, exit 2."""
+    return cli.run(_main, argv)
 
 
 if __name__ == "__main__":

@@ -58,3 +58,13 @@ def test_too_little_disk_fails(tmp_path, monkeypatch):
 
 def test_offline_hub_is_not_a_failure():
     assert doctor.check_hub(CourseConfig(hub_offline=True)).ok
+
+
+def test_a_bad_setting_is_one_line_and_exit_2_with_the_traceback_on_request():
+    env = {**os.environ, "COURSE_SCALE": "huge"}
+    run = subprocess.run([sys.executable, "-m", "course_lib.doctor"], env=env, capture_output=True, text=True)
+    assert run.returncode == 2 and run.stderr.startswith("error: ") and "huge" in run.stderr
+    assert "Traceback" not in run.stderr
+    debug = subprocess.run([sys.executable, "-m", "course_lib.doctor", "--traceback"], env=env,
+                           capture_output=True, text=True)
+    assert debug.returncode == 1 and "Traceback" in debug.stderr

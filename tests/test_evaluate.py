@@ -1,10 +1,13 @@
 """Success-rate arithmetic and one end-to-end simulated episode of a tiny checkpoint."""
 
+import numpy as np
 import pytest
 from dataset_fixtures import make_synthetic_dataset
 
+from course_lib import evaluate as evaluation
 from course_lib import train as training
 from course_lib.evaluate import EvalResult, episode_frames, evaluate, load_policy, plot_success_rates, wilson_interval
+from course_lib.sim.env import SO100PickPlaceEnv
 
 
 @pytest.mark.parametrize(
@@ -23,7 +26,19 @@ def test_wilson_interval_rejects_impossible_counts():
         wilson_interval(11, 10)
 
 
-def test_a_tiny_checkpoint_runs_in_the_simulator(tmp_path):
+def film_with_reset_counts(monkeypatch) -> None:
+    """Every rendered frame of the sim env holds the number of resets so far (1 = the first episode)."""
+    real_reset = SO100PickPlaceEnv.reset
+
+    def counting_reset(self, **kwargs):
+        self.resets_so_far = getattr(self, "resets_so_far", 0) + 1
+        return real_reset(self, **kwargs)
+
+    monkeypatch.setattr(SO100PickPlaceEnv, "reset", counting_reset)
+    monkeypatch.setattr(SO100PickPlaceEnv, "render", lambda self: np.full((96, 128, 3), self.resets_so_far, np.uint8))
+
+
+def test_a_tiny_checkpoint_runs_in_the_simulator(tmp_path, monkeypatch):
     root = make_synthetic_dataset(tmp_path / "dataset", episodes_per_task=2, n_frames=32)
     config = training.preset("smoke", "act", root, tmp_path / "run", steps=2, eval_every=2, device="cpu",
                              features=("observation.state", "observation.images.front"), min_val_frames=10)
@@ -31,8 +46,10 @@ def test_a_tiny_checkpoint_runs_in_the_simulator(tmp_path):
     result = evaluate(tmp_path / "run", n_episodes=1, episode_length=5)
     assert len(result.successes) == 1 and result.seeds == [10_000]
     assert result.interval == wilson_interval(sum(result.successes), 1)
+    film_with_reset_counts(monkeypatch)
     frames, _ = episode_frames(tmp_path / "run", episode_length=3)
-    assert frames.shape[1:] == (96, 128, 3) and len(frames) >= 3
+    assert frames.shape == (4, 96, 128, 3)  # the reset scene and one frame per step
+    assert (frames == 1).all(), "the video must end on the episode's last step, not on the auto-reset scene"
     policy, _, _ = load_policy(tmp_path / "run", n_action_steps=1)
     assert policy.config.n_action_steps == 1
     with pytest.raises(ValueError, match="between 1 and the predicted chunk's 10 steps"):
@@ -47,3 +64,35 @@ def test_success_plot_has_one_bar_per_policy_at_its_rate():
     fig = plot_success_rates({"camera": result(3, 10), "privileged": result(9, 10)})
     bars = fig.axes[0].patches
     assert [round(bar.get_width()) for bar in bars] == [30, 90]
+
+
+def fake_checkpoint(folder):
+    (folder / "pretrained_model").mkdir(parents=True)
+    (folder / "pretrained_model" / "config.json").write_text("{}")
+    return folder / "pretrained_model"
+
+
+def test_a_lerobot_train_run_folder_is_accepted(tmp_path):
+    run = tmp_path / "outputs" / "train" / "act_so100"
+    model = fake_checkpoint(run / "checkpoints" / "000020")
+    (run / "checkpoints" / "last").symlink_to("000020")  # lerobot-train's layout: no best
+    assert evaluation.resolve_checkpoint(run).resolve() == model
+    best = fake_checkpoint(run / "checkpoints" / "best")
+    assert evaluation.resolve_checkpoint(run) == best  # course_lib.train's best comes first
+
+
+def test_impossible_counts_are_refused_before_the_model_loads(tmp_path, capsys):
+    missing = tmp_path / "no_such_run"
+    with pytest.raises(ValueError, match="at least 1"):
+        evaluate(missing, n_episodes=0)  # not FileNotFoundError: nothing was loaded yet
+    with pytest.raises(ValueError, match="0 or more"):
+        evaluate(missing, n_episodes=3, n_videos=-1)
+    with pytest.raises(SystemExit) as exit_:
+        evaluation.main([str(missing), "--episodes", "-5"])
+    assert exit_.value.code == 2 and "--episodes: must be at least 1, got -5" in capsys.readouterr().err
+
+
+def test_a_missing_checkpoint_is_one_line_and_exit_2(tmp_path, capsys):
+    assert evaluation.main([str(tmp_path / "no_such_run")]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: No trained policy under") and "Traceback" not in err

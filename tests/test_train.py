@@ -114,7 +114,9 @@ def test_an_empty_validation_split_is_a_clear_error(dataset_root, tmp_path):
 
 
 def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(dataset_root, tmp_path, monkeypatch):
-    real_update = training.update_policy
+    from lerobot.scripts import lerobot_train
+
+    real_update = lerobot_train.update_policy
 
     def update_that_breaks_at_step_3(tracker, policy, batch, *args, **kwargs):
         tracker, outputs = real_update(tracker, policy, batch, *args, **kwargs)
@@ -122,7 +124,7 @@ def test_nan_loss_stops_and_keeps_the_last_good_checkpoint(dataset_root, tmp_pat
             tracker.loss = math.nan
         return tracker, outputs
 
-    monkeypatch.setattr(training, "update_policy", update_that_breaks_at_step_3)
+    monkeypatch.setattr(lerobot_train, "update_policy", update_that_breaks_at_step_3)
     result = training.train(tiny(dataset_root, tmp_path / "run"))
     assert result.stop_reason == "nan_loss" and "NaN" in result.message
     assert (tmp_path / "run/checkpoints/last").resolve().name == "000002"
@@ -152,7 +154,9 @@ def test_cli_runs_under_accelerate_launch_on_cpu(dataset_root, tmp_path):
 def test_environment_state_is_normalised_like_the_joint_state(dataset_root, tmp_path):
     policy_config = training.policy_config_for(tiny(dataset_root, tmp_path / "run"), "cpu")
     mapping = policy_config.normalization_mapping
-    assert mapping["ENV"] == mapping["STATE"] == training.NormalizationMode.MEAN_STD
+    from lerobot.configs import NormalizationMode
+
+    assert mapping["ENV"] == mapping["STATE"] == NormalizationMode.MEAN_STD
 
 
 def test_an_input_that_never_changes_is_refused(tmp_path):
@@ -192,3 +196,71 @@ def test_a_split_of_other_episodes_is_refused(dataset_root, tmp_path):
     save_split(Split(train=[0, 1, 2], val=[3], val_fraction=0.1, seed=0), split_path(load_local_dataset(root)))
     with pytest.raises(ValueError, match="covers 4 episodes, but the dataset has 6"):
         training.train(tiny(root, tmp_path / "run"))
+
+
+def test_a_run_that_reaches_its_last_step_has_finished_even_when_patience_runs_out(dataset_root, tmp_path,
+                                                                                   monkeypatch):
+    losses = iter([1.0, 2.0, 3.0])
+    monkeypatch.setattr(training, "validation_loss", lambda *args, **kwargs: next(losses))
+    result = training.train(tiny(dataset_root, tmp_path / "run", patience=1))  # evaluations at steps 2, 4
+    assert (result.stop_reason, result.final_step) == ("finished", 4)
+    assert training.train(tiny(dataset_root, tmp_path / "run", patience=1)).stop_reason == "finished"  # rerun
+    losses = iter([1.0, 2.0, 3.0])
+    stopped = training.train(tiny(dataset_root, tmp_path / "run6", patience=1, steps=6))
+    assert (stopped.stop_reason, stopped.final_step) == ("early_stopping", 4) and "best at step 2" in stopped.message
+
+
+def test_a_workspace_copied_to_another_path_resumes(dataset_root, tmp_path):
+    workspace = tmp_path / "teacher"
+    shutil.copytree(dataset_root, workspace / "datasets" / "pick")
+    training.train(tiny(workspace / "datasets" / "pick", workspace / "run", max_steps_this_run=2))
+    learner = tmp_path / "learner"
+    shutil.copytree(workspace, learner, symlinks=True)
+    shutil.rmtree(workspace)
+    seen = []
+    result = training.train(tiny(learner / "datasets" / "pick", learner / "run"),
+                            on_step=lambda step, loss: seen.append(step))
+    assert seen == [3, 4] and result.stop_reason == "finished"
+
+
+def test_a_misspelt_policy_option_names_the_close_matches(dataset_root, tmp_path):
+    config = tiny(dataset_root, tmp_path / "run", policy_options={"dim_modle": 64})
+    with pytest.raises(ValueError, match=r"Unknown act policy option 'dim_modle' \(did you mean 'dim_model'"):
+        training.policy_config_for(config, "cpu")
+
+
+def test_a_state_only_policy_decodes_no_camera_video(dataset_root, tmp_path):
+    def first_sample(features):
+        config = tiny(dataset_root, tmp_path / "run", features=features)
+        policy_config = training.policy_config_for(config, "cpu")
+        full = load_local_dataset(dataset_root)
+        training.select_input_features(policy_config, full, config.features)
+        skip = training.unread_videos(policy_config, full)
+        return training.episode_dataset(config, [0], {}, skip)[0]
+
+    assert not [key for key in first_sample(("observation.state",)) if key.startswith("observation.images")]
+    camera_sample = first_sample(("observation.state", "observation.images.front"))
+    assert "observation.images.front" in camera_sample and "observation.images.wrist" not in camera_sample
+
+
+def test_only_a_jump_above_the_recent_gradient_norms_is_a_spike():
+    recent = training.deque(maxlen=training.GRAD_NORM_WINDOW)
+    for norm in np.geomspace(500, 15, 100):  # ACT from scratch: huge at first, then steadily 10-25
+        assert training.gradient_spike(float(norm), recent) is None
+        recent.append(float(norm))
+    assert training.gradient_spike(25.0, recent) is None
+    assert training.gradient_spike(2000.0, recent) == pytest.approx(float(np.median(recent)))
+
+
+def test_cli_errors_are_one_line_and_exit_2(dataset_root, tmp_path, capsys):
+    argv = ["--dataset-root", str(dataset_root), "--output-dir", str(tmp_path / "run"), "--scale", "smoke",
+            "--policy-options", '{"chunk_sise": 5}']
+    assert training.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: Unknown act policy option 'chunk_sise' (did you mean 'chunk_size'")
+    assert "Traceback" not in err and "--traceback" in err
+    with pytest.raises(ValueError, match="chunk_sise"):
+        training.main([*argv, "--traceback"])
+    with pytest.raises(SystemExit):
+        training.main([*argv[:-1], "{dim_model: 64}"])
+    assert "is not valid JSON" in capsys.readouterr().err
