@@ -11,12 +11,12 @@ setup:
 	bash scripts/setup_env.sh
 
 # Execute every notebook top to bottom at workshop scale (override with COURSE_SCALE=full, or
-# run a few with NOTEBOOKS="notebooks/00_setup.ipynb"); executed copies land in build/notebooks,
-# the committed notebooks stay clean.
+# run a few with NOTEBOOKS="notebooks/00_setup.ipynb"). The runner prints each cell as it starts and
+# ends, with times, and a time table at the end; executed copies (and timings.json) land in
+# build/notebooks, the committed notebooks stay clean.
 NOTEBOOKS ?= notebooks/*.ipynb
 course: setup
-	COURSE_SCALE=$${COURSE_SCALE:-workshop} $(PYTHON) -m jupyter nbconvert --to notebook --execute \
-		--ExecutePreprocessor.timeout=-1 --output-dir build/notebooks $(NOTEBOOKS)
+	COURSE_SCALE=$${COURSE_SCALE:-workshop} $(PYTHON) -m course_lib.run_course --output-dir build/notebooks $(NOTEBOOKS)
 
 # Library tests, then every notebook at smoke scale. Two torch threads: on a 2-core machine
 # more threads contend and slow training steps many times over.

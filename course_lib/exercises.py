@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 
+from course_lib.datasets import episode_frames
+
 
 def _report(ok: bool | None, success: str, hint: str) -> bool:
     if ok is None:
@@ -40,7 +42,8 @@ def check_pan_angle(measured_pan_deg: float | None, commanded_deg: float = 45.0)
 
 def check_resumed_recording(report, previous_total: int) -> bool:
     """02_record, exercise 1: two more episodes appended to the course dataset."""
-    hint = "config = course_record_config(config); config.num_episodes = 2; config.resume = True; record_demonstrations(config)"
+    hint = ("more_config = course_record_config(config); more_config.num_episodes = 2; more_config.resume = True; "
+            "more = record_demonstrations(more_config)  (a new name: later cells still need `config`)")
     if report is None:
         return _report(None, "", hint)
     ok = report.kept == 2 and report.total_episodes == previous_total + 2
@@ -56,13 +59,26 @@ def check_spoiler_effects(answer: dict | None) -> bool:
     return _report(ok, "a nudged cube is a missed grasp; an early release is a drop", hint)
 
 
-def check_longest_episode(answer: int | None, lengths: np.ndarray) -> bool:
-    """03_inspect, exercise 1: the index of the longest episode."""
-    hint = "episode_lengths(dataset) gives one length per episode; np.argmax finds the largest"
+def pan_swings(dataset) -> np.ndarray:
+    """How far each episode turns the shoulder: max − min of its ``shoulder_pan`` target, in degrees.
+
+    It depends on where the cube was, so it differs between episodes (their lengths may not: the
+    scripted expert takes the same time for every scene).
+    """
+    swings = [np.ptp(episode_frames(dataset, episode)["action"][:, 0]) for episode in range(dataset.num_episodes)]
+    return np.asarray(swings)
+
+
+def check_widest_pan_swing(answer: int | None, dataset) -> bool:
+    """03_inspect, exercise 1: the episode whose ``shoulder_pan`` target spans the widest range."""
+    hint = ('episode_frames(dataset, ep)["action"][:, 0] is episode ep\'s shoulder_pan target; its max − min is '
+            "the swing; np.argmax over the episodes' swings gives the index")
     if answer is None:
         return _report(None, "", hint)
-    ok = lengths[int(answer)] == lengths.max()
-    return _report(ok, f"episode {answer} has {lengths.max()} frames, the most", hint)
+    swings = pan_swings(dataset)
+    widest = int(np.argmax(swings))
+    ok = int(answer) == widest
+    return _report(ok, f"episode {widest} turns the shoulder through {swings[widest]:.1f}°, the widest", hint)
 
 
 def check_spoiled_tracking(tracking_ok: bool | None) -> bool:

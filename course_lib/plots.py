@@ -1,4 +1,4 @@
-"""The figures of the inspect notebook.
+"""The figures of the inspect notebook, and :func:`show_once` for figures made elsewhere.
 
 Each function returns its :class:`~matplotlib.figure.Figure` (closed in pyplot, so a notebook shows
 it once, as the cell's value, and tests can count its axes without a display).
@@ -13,8 +13,13 @@ import numpy as np
 from matplotlib.figure import Figure
 
 
-def _detached(fig: Figure) -> Figure:
-    """Leave pyplot's list of open figures: no double display, no memory growth in loops."""
+def show_once(fig: Figure) -> Figure:
+    """Take ``fig`` out of pyplot's open figures and return it, so a notebook shows it once.
+
+    Jupyter displays a figure still open in pyplot at the end of the cell *and* the figure returned
+    as the cell's value: twice. Closed, it is shown only as the value (and loops do not pile up
+    open figures).
+    """
     fig.tight_layout()
     plt.close(fig)
     return fig
@@ -38,7 +43,7 @@ def plot_state_vs_action(episode_frames: dict, feature_names: list[str]) -> Figu
     for ax in axes.flat[len(feature_names) :]:
         ax.remove()
     axes.flat[0].legend(fontsize="small")
-    return _detached(fig)
+    return show_once(fig)
 
 
 def frame_grid(frames: list[np.ndarray], titles: list[str] | None = None, columns: int = 4) -> Figure:
@@ -53,7 +58,7 @@ def frame_grid(frames: list[np.ndarray], titles: list[str] | None = None, column
         ax.axis("off")
     for ax in axes.flat[len(frames) :]:
         ax.remove()
-    return _detached(fig)
+    return show_once(fig)
 
 
 def episode_length_histogram(lengths: np.ndarray, fps: int) -> Figure:
@@ -62,4 +67,4 @@ def episode_length_histogram(lengths: np.ndarray, fps: int) -> Figure:
     ax.hist(np.asarray(lengths) / fps, bins=min(20, max(1, len(lengths))))
     ax.set_xlabel("episode length (s)")
     ax.set_ylabel("episodes")
-    return _detached(fig)
+    return show_once(fig)

@@ -9,6 +9,17 @@ large install this CPU course otherwise never uses. HDF5 (``h5py``) holds the sa
 opens in any language, and is what many robot-learning codebases (robomimic, ACT) load. A learner
 with TensorFlow installed would write RLDS with a ``tfds`` dataset builder reading these files.
 
+File size: a 96×128 camera cropped and resized to 256×256 has 7× more pixels than it recorded, and
+HDF5 compresses each frame on its own (gzip), where the dataset's video compresses across frames.
+Measured on a two-episode smoke dataset (234 frames, 96×128): 256×256 frames took 46 MB raw, 12.4 MB
+with gzip level 4, 12.0 MB with level 9 (2× the write time), 18.1 MB with lzf, and the same 12.4 MB
+with chunks of 32 frames (gzip sees 32 KB at a time, less than one frame); lossless PNG frames
+9–10 MB. Storing the 96×96 crop instead: 2.3 MB, 5.5× smaller, written about 3× faster; reading an
+episode back takes about 3× longer (the resize). So the export never stores more
+pixels than the camera recorded: images smaller than ``image_size`` are kept at their own square
+size and :func:`load_hdf5_episode` resizes them to ``image_size`` when reading (bit for bit what
+resizing before saving gives). Cameras at ``image_size`` or larger are stored at ``image_size``.
+
 Image convention: the functions here work on torch ``(..., C, H, W)`` float tensors, the layout
 torch models use. NumPy ``(..., H, W, C)`` uint8 images (what cameras, LeRobot videos and the HDF5
 file hold) are accepted too and converted on the way in and back on the way out.
@@ -111,6 +122,11 @@ def _write_stats(file: h5py.File, stats: dict) -> None:
             file.create_dataset(f"stats/{key}/{name}", data=value)
 
 
+def _stored_side(images: np.ndarray, image_size: int) -> int:
+    """The square side kept in the file: ``image_size``, or the camera's own if smaller (no upscaling)."""
+    return min(image_size, *images.shape[-3:-1])
+
+
 def _write_episode(
     file: h5py.File,
     dataset: LeRobotDataset,
@@ -124,10 +140,11 @@ def _write_episode(
     group.attrs["task"] = episode_tasks(dataset)[episode_index]
     group.create_dataset("observation/state", data=frames["state"])
     for camera, images in frames.get("images", {}).items():
+        side = _stored_side(images, image_size)
         group.create_dataset(
             f"observation/images/{camera}",
-            data=center_crop_resize(images, image_size),
-            chunks=(1, image_size, image_size, 3),
+            data=center_crop_resize(images, side),
+            chunks=(1, side, side, 3),
             compression="gzip",
         )
     group.create_dataset("action", data=frames["action"])
@@ -151,7 +168,9 @@ def export_hdf5(
     Layout: ``/episode_000000/{observation/state, observation/images/<camera>, action,
     action_normalized}`` with a ``task`` attribute (and ``split`` = ``"train"``/``"val"`` when a
     :class:`~course_lib.datasets.Split` is given), ``/stats/<feature>/<stat>`` with the statistics
-    used for ``action_normalized``, and the fps and joint names as file attributes.
+    used for ``action_normalized``, and the fps, joint names, cameras and ``image_size`` as file
+    attributes. Images are square, at most ``image_size`` on a side; smaller ones (a camera below
+    ``image_size``) are resized on reading, see the module docstring for why.
     """
     stats = normalization_stats(dataset)
     split_of = _split_labels(split) if split else {}
@@ -161,12 +180,20 @@ def export_hdf5(
         file.attrs["fps"] = dataset.fps
         file.attrs["joint_names"] = json.dumps(dataset.features[ACTION]["names"])
         file.attrs["cameras"] = json.dumps(list(cameras))
+        file.attrs["image_size"] = image_size
         _write_stats(file, stats)
         for episode_index in tqdm(range(dataset.meta.total_episodes), desc="export", unit="episode"):
             group = _write_episode(file, dataset, episode_index, image_size, cameras, stats)
             if episode_index in split_of:
                 group.attrs["split"] = split_of[episode_index]
     return path
+
+
+def megabytes(path: Path) -> float:
+    """Disk size of a file, or of every file under a folder: to compare an export with its dataset."""
+    path = Path(path)
+    files = [path] if path.is_file() else [file for file in path.rglob("*") if file.is_file()]
+    return sum(file.stat().st_size for file in files) / 1e6
 
 
 def load_hdf5_stats(path: Path) -> dict[str, dict[str, np.ndarray]]:
@@ -176,14 +203,19 @@ def load_hdf5_stats(path: Path) -> dict[str, dict[str, np.ndarray]]:
 
 
 def load_hdf5_episode(path: Path, episode_index: int) -> dict:
-    """Read one exported episode back: arrays keyed like :func:`course_lib.datasets.episode_frames`."""
+    """Read one exported episode back: arrays keyed like :func:`course_lib.datasets.episode_frames`.
+
+    Images come back at the export's ``image_size``, resized here if the file keeps them smaller.
+    """
     with h5py.File(path, "r") as file:
         group = file[episode_group_name(episode_index)]
+        size = int(file.attrs["image_size"])
         return {
             "state": group["observation/state"][()],
             "action": group["action"][()],
             "action_normalized": group["action_normalized"][()],
-            "images": {camera: images[()] for camera, images in group.get("observation/images", {}).items()},
+            "images": {camera: center_crop_resize(images[()], size)
+                       for camera, images in group.get("observation/images", {}).items()},
             "task": group.attrs["task"],
             "split": group.attrs.get("split"),
         }

@@ -25,3 +25,12 @@ def test_episode_length_histogram_is_in_seconds() -> None:
     fig = plots.episode_length_histogram(np.array([30, 60, 90]), fps=30)
     assert len(fig.axes) == 1
     assert "(s)" in fig.axes[0].get_xlabel()
+
+
+def test_show_once_leaves_pyplots_open_figures() -> None:
+    """A figure still open in pyplot is displayed again at the end of the cell: shown twice."""
+    import matplotlib.pyplot as plt
+
+    fig, _ = plt.subplots()
+    assert plots.show_once(fig) is fig
+    assert fig.number not in plt.get_fignums()

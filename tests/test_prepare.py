@@ -83,3 +83,24 @@ def test_hdf5_export_holds_every_episode_and_the_stats(good_dataset: LeRobotData
         assert file["episode_000000/observation/images/front"].compression == "gzip"
     stats = prepare.load_hdf5_stats(exported)
     np.testing.assert_array_equal(stats["action"]["q01"], normalization_stats(good_dataset)["action"]["q01"])
+
+
+def test_hdf5_never_stores_more_pixels_than_the_camera_recorded(
+    good_dataset: LeRobotDataset, tmp_path: Path  # noqa: F811
+) -> None:
+    """96×128 frames exported for 256×256 are kept as 96×96 crops and come back at 256×256, bit for bit."""
+    path = prepare.export_hdf5(good_dataset, tmp_path / "small.h5", image_size=256)
+    with h5py.File(path) as file:
+        assert file["episode_000002/observation/images/front"].shape[1:] == (96, 96, 3)
+        assert file.attrs["image_size"] == 256
+    source = episode_frames(good_dataset, 2, cameras=("front",))["images"]["front"]
+    images = prepare.load_hdf5_episode(path, 2)["images"]["front"]
+    np.testing.assert_array_equal(images, prepare.center_crop_resize(source, 256))
+
+
+def test_megabytes_of_a_file_and_of_a_folder(tmp_path: Path) -> None:
+    (tmp_path / "sub").mkdir()
+    (tmp_path / "sub" / "a.bin").write_bytes(b"x" * 1_500_000)
+    (tmp_path / "b.bin").write_bytes(b"x" * 500_000)
+    assert prepare.megabytes(tmp_path / "b.bin") == pytest.approx(0.5)
+    assert prepare.megabytes(tmp_path) == pytest.approx(2.0)
