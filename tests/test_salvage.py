@@ -18,7 +18,8 @@ import pyarrow.parquet as pq
 import pytest
 
 from course_lib.datasets import DamagedDatasetError, load_local_dataset, parquet_problem
-from course_lib.salvage import ThriftReader, ThriftWriter, salvage
+from course_lib.salvage import salvage
+from course_lib.salvage.thrift import ThriftReader, ThriftWriter
 
 DATA_FILE = "data/chunk-000/file-000.parquet"
 EPISODES_FILE = "meta/episodes/chunk-000/file-000.parquet"
