@@ -17,13 +17,14 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from course_lib.cli import UNACTIONABLE_WARNINGS
 from course_lib.config import CourseConfig, load_config
 
-# Lines a learner cannot act on. The PEFT and bitsandbytes messages ask for an upgrade or a
-# `pip install kernels` that would break the course's pinned versions; the rest is progress or
-# encoder chatter.
+# Lines a learner cannot act on. The PEFT and bitsandbytes messages (the ones course_lib.cli
+# silences in-process) ask for an upgrade or a `pip install kernels` that would break the course's
+# pinned versions; the rest is progress or encoder chatter.
 NOISE = tuple(re.compile(pattern) for pattern in (
-    r"Support for Transformers < [\d.]+ is deprecated in PEFT",
+    *(message for _, message in UNACTIONABLE_WARNINGS),
     r"^\s*warnings\.warn\(",
     r"pip install kernels",
     r"^\s*(Map|Filter|Casting|Saving|Generating)[^:]*:\s+\d+%",

@@ -96,3 +96,12 @@ def test_a_missing_checkpoint_is_one_line_and_exit_2(tmp_path, capsys):
     assert evaluation.main([str(tmp_path / "no_such_run")]) == 2
     err = capsys.readouterr().err
     assert err.startswith("error: No trained policy under") and "Traceback" not in err
+
+
+def test_the_checkpoint_folder_name_is_lerobots():
+    # evaluate.py spells it out to stay import-light; LeRobot's constant is the authority.
+    from lerobot.utils.constants import PRETRAINED_MODEL_DIR
+
+    from course_lib import evaluate
+
+    assert evaluate.PRETRAINED_MODEL_DIR == PRETRAINED_MODEL_DIR
