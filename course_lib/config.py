@@ -11,6 +11,8 @@ Environment variables
 ``COURSE_HARDWARE``   ``1`` to drive a real SO-100 instead of the simulator (default ``0``)
 ``COURSE_ROBOT_PORT`` serial port of the follower arm on hardware, e.g. ``/dev/ttyACM1``
 ``COURSE_LEADER_PORT`` serial port of the leader arm you move by hand, e.g. ``/dev/ttyACM0``
+``COURSE_CAMERA_TYPE`` cameras of the hardware path: ``opencv`` (default: USB cameras 0, 1, ...) or
+                      ``so100_rig`` (the simulated rig's, ``python -m course_lib.sim.rig``)
 ``COURSE_WORKSPACE``  where datasets, checkpoints and logs go (default ``<repo>/workspace``)
 ``COURSE_SEED``       base random seed (default ``0``)
 ``HF_HUB_OFFLINE``    ``1`` never contacts the Hugging Face Hub. Importing ``course_lib`` sets it to ``1``
@@ -29,6 +31,8 @@ from typing import Any, Literal, get_args
 
 Scale = Literal["smoke", "workshop", "full"]
 SCALES: tuple[str, ...] = get_args(Scale)
+CameraType = Literal["opencv", "so100_rig"]
+CAMERA_TYPES: tuple[str, ...] = get_args(CameraType)
 
 
 @dataclass(frozen=True)
@@ -161,6 +165,7 @@ class CourseConfig:
     hardware: bool = False
     robot_port: str | None = None
     leader_port: str | None = None
+    camera_type: CameraType = "opencv"
     workspace: Path = field(default_factory=default_workspace)
     seed: int = 0
     hub_offline: bool = True
@@ -171,6 +176,8 @@ class CourseConfig:
                 f"Unknown course scale {self.scale!r}. Choose one of {', '.join(SCALES)} "
                 f"(e.g. export COURSE_SCALE=smoke)."
             )
+        if self.camera_type not in CAMERA_TYPES:
+            raise ValueError(f"Unknown COURSE_CAMERA_TYPE {self.camera_type!r}: use {' or '.join(CAMERA_TYPES)}.")
         if self.hardware and not self.robot_port:
             raise ValueError(
                 "COURSE_HARDWARE=1 needs the follower arm's serial port: set COURSE_ROBOT_PORT "
@@ -234,6 +241,7 @@ def load_config() -> CourseConfig:
         hardware=_env_flag("COURSE_HARDWARE", False),
         robot_port=os.environ.get("COURSE_ROBOT_PORT") or None,
         leader_port=os.environ.get("COURSE_LEADER_PORT") or None,
+        camera_type=os.environ.get("COURSE_CAMERA_TYPE") or "opencv",  # type: ignore[arg-type]
         workspace=Path(workspace).expanduser() if workspace else default_workspace(),
         seed=int(os.environ.get("COURSE_SEED", "0")),
         hub_offline=_env_flag("HF_HUB_OFFLINE", True),

@@ -189,6 +189,23 @@ def check_hub(config: CourseConfig) -> CheckResult:
                        required=False)
 
 
+def check_arms(config: CourseConfig) -> list[CheckResult]:
+    """On hardware (``COURSE_HARDWARE=1``): do the follower's and the leader's six motors answer?"""
+    from course_lib.hardware import check_arm
+
+    arms = {"follower": config.robot_port, "leader": config.leader_port}
+    results = []
+    for role, port in arms.items():
+        if port is None:
+            results.append(CheckResult(f"{role} arm", False, "no port set", required=False,
+                                       fix=f"set COURSE_{'ROBOT' if role == 'follower' else 'LEADER'}_PORT "
+                                           "(find it with `lerobot-find-port`)"))
+            continue
+        ok, detail = check_arm(port, role)
+        results.append(CheckResult(f"{role} arm", ok, detail, fix="see the message; then run this check again"))
+    return results
+
+
 def run_checks(config: CourseConfig | None = None) -> list[CheckResult]:
     config = config or load_config()
     pins = pinned_requirements()
@@ -203,7 +220,7 @@ def run_checks(config: CourseConfig | None = None) -> list[CheckResult]:
         lambda: check_disk(config),
         lambda: check_hub(config),
     ]
-    return [check() for check in checks]
+    return [check() for check in checks] + (check_arms(config) if config.hardware else [])
 
 
 def report(results: list[CheckResult]) -> bool:

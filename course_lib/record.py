@@ -36,6 +36,7 @@ from lerobot.utils.feature_utils import build_dataset_frame, hw_to_dataset_featu
 from lerobot.utils.utils import SuppressProgressBars
 from tqdm.auto import tqdm
 
+from course_lib import hardware
 from course_lib.config import CourseConfig, check_writable
 from course_lib.robots import SimCameraConfig, SO100SimRobot, SO100SimRobotConfig
 from course_lib.sim import CUBE_COLORS, ScriptedExpert, task_for
@@ -419,17 +420,10 @@ def robot_and_leader_flags(course: CourseConfig, cameras: tuple[str, ...], heigh
 
     Everything else in a ``lerobot-record`` command is the same for both, which is the point.
     """
-    if not course.hardware:
-        specs = ", ".join(f"{name}: {{type: so100_sim_camera, width: {width}, height: {height}}}" for name in cameras)
-        return ["--robot.type=so100_sim", f"--robot.cameras={{{specs}}}", "--teleop.type=so100_expert_leader"]
-    if not course.leader_port:
-        raise ValueError("recording on hardware needs the leader arm's port too: set COURSE_LEADER_PORT "
-                         "(find it with `lerobot-find-port`)")
-    specs = ", ".join(f"{name}: {{type: opencv, index_or_path: {index}, width: {width}, height: {height}, fps: 30}}"
-                      for index, name in enumerate(cameras))
-    return ["--robot.type=so100_follower", f"--robot.port={course.robot_port}", "--robot.id=follower",
-            f"--robot.cameras={{{specs}}}",
-            "--teleop.type=so100_leader", f"--teleop.port={course.leader_port}", "--teleop.id=leader"]
+    if course.hardware:
+        return [*hardware.follower_flags(course, cameras, height, width), *hardware.leader_flags(course)]
+    specs = ", ".join(f"{name}: {{type: so100_sim_camera, width: {width}, height: {height}}}" for name in cameras)
+    return ["--robot.type=so100_sim", f"--robot.cameras={{{specs}}}", "--teleop.type=so100_expert_leader"]
 
 
 def recorded_episodes(root: Path) -> int:
