@@ -19,6 +19,7 @@ from pathlib import Path
 
 from course_lib.cli import UNACTIONABLE_WARNINGS
 from course_lib.config import CourseConfig, load_config
+from course_lib.scheduling import normal_priority
 
 # Lines a learner cannot act on. The PEFT and bitsandbytes messages (the ones course_lib.cli
 # silences in-process) ask for an upgrade or a `pip install kernels` that would break the course's
@@ -32,7 +33,8 @@ NOISE = tuple(re.compile(pattern) for pattern in (
 ))
 RECORD_START = re.compile(r"^(DEBUG|INFO|WARNING|ERROR|CRITICAL)[ :]")
 WARNING = re.compile(r"^(WARNING|ERROR|CRITICAL)[ :]|\b\w*(Warning|Error)\b:")
-SLOW_LOOP = re.compile(r"running slower \(([\d.]+) Hz\) than the target FPS \((\d+) Hz\)")
+# lerobot-record prints the target as "30 Hz", lerobot-rollout as "30.0 Hz".
+SLOW_LOOP = re.compile(r"running slower \(([\d.]+) Hz\) than the target FPS \(([\d.]+) Hz\)")
 EPISODE_STARTED = re.compile(r"Recording episode (\d+)")
 # LeRobot logs a running count while the encoder queue is full, then the episode's total when it ends.
 DROPPED_FRAMES = re.compile(r"Episode finished with (\d+) dropped frame")
@@ -75,7 +77,7 @@ def summarize_log(log: str) -> LogSummary:
             summary.slow_loop_warnings += 1
             rate = float(slow.group(1))
             summary.lowest_rate_hz = rate if summary.lowest_rate_hz is None else min(summary.lowest_rate_hz, rate)
-            summary.target_rate_hz = int(slow.group(2))
+            summary.target_rate_hz = round(float(slow.group(2)))
         elif started := EPISODE_STARTED.search(line):
             episodes.add(started.group(1))
         elif dropped := DROPPED_FRAMES.search(line):
@@ -138,6 +140,7 @@ def run_lerobot_cli(command: list[str], config: CourseConfig | None = None, **en
     """
     config = config or load_config()
     executable = Path(sys.executable).with_name(command[0])
+    normal_priority()  # else the command may inherit a video encoder's real-time priority
     start = time.perf_counter()
     run = subprocess.run([str(executable), *command[1:]], capture_output=True, text=True,
                          env={**os.environ, **config.lerobot_cli_environment(), **environment})

@@ -38,6 +38,7 @@ from tqdm.auto import tqdm
 
 from course_lib import hardware
 from course_lib.config import CourseConfig, check_writable
+from course_lib.scheduling import normal_priority
 from course_lib.robots import SimCameraConfig, SO100SimRobot, SO100SimRobotConfig
 from course_lib.sim import CUBE_COLORS, ScriptedExpert, task_for
 from course_lib.sim.scene import CUBE_HALF_SIZE
@@ -322,6 +323,7 @@ def save_episode_safely(dataset: LeRobotDataset, config: RecordConfig) -> LeRobo
             dataset.save_episode()
         dataset.finalize()
         end_save(config.root)
+        normal_priority()  # encoding the episode's video may have made this thread real-time
     except OSError as error:
         if error.errno == errno.ENOSPC:
             raise OSError(error.errno, f"disk full while saving episode {dataset.num_episodes} to {config.root}; the "

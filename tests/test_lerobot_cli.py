@@ -73,3 +73,11 @@ def test_a_failure_names_the_exit_status_and_the_log(config: CourseConfig) -> No
         run_lerobot_cli(["python", "-c", script], config)
     assert "the real problem" in str(error.value) and "pip install kernels" not in str(error.value)
     assert str(config.logs_dir) in str(error.value)
+
+
+def test_rollouts_slow_loop_lines_are_counted_too() -> None:
+    line = ("WARNING 2026-12-16 06:04:50 ollout.py:210 Record loop is running slower (22.5 Hz) than the target "
+            "FPS (30.0 Hz). Dataset frames might be dropped and robot control might be unstable.")
+    summary = summarize_log(line)
+    assert (summary.slow_loop_warnings, summary.lowest_rate_hz, summary.target_rate_hz) == (1, 22.5, 30)
+    assert not summary.warnings
