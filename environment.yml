@@ -33,5 +33,6 @@ dependencies:
       - ipywidgets==8.1.9
       - nbmake==1.5.5
       - pytest==9.2.0
+      - hypothesis==6.173.3
       - -e .
       - -e plugins/lerobot_robot_so100_sim
