@@ -9,10 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from course_lib.datasets import episode_frames
 
-
-def _report(ok: bool | None, success: str, hint: str) -> bool:
+def report_answer(ok: bool | None, success: str, hint: str) -> bool:
+    """The one line every checker prints; ``ok=None`` means not attempted yet. Returns ``bool(ok)``."""
     if ok is None:
         print(f"… not attempted yet. Hint: {hint}")
         return False
@@ -24,10 +23,10 @@ def check_wrist_frame(frame: np.ndarray | None, height: int, width: int) -> bool
     """00_setup, exercise 1: a wrist-camera frame at the scale's size."""
     hint = 'render with sim.render("wrist", height, width); the result is an (H, W, 3) uint8 array'
     if frame is None:
-        return _report(None, "", hint)
+        return report_answer(None, "", hint)
     frame = np.asarray(frame)
     shape_ok = frame.shape == (height, width, 3) and frame.dtype == np.uint8
-    return _report(shape_ok and frame.std() > 0, f"a {height}×{width} colour image from the wrist camera", hint)
+    return report_answer(shape_ok and frame.std() > 0, f"a {height}×{width} colour image from the wrist camera", hint)
 
 
 def check_pan_angle(measured_pan_deg: float | None, commanded_deg: float = 45.0) -> bool:
@@ -35,9 +34,9 @@ def check_pan_angle(measured_pan_deg: float | None, commanded_deg: float = 45.0)
     hint = (f"step the env with an action whose first value (shoulder_pan, degrees) is {commanded_deg:g} "
             "for about a second, then read obs['agent_pos'][0]")
     if measured_pan_deg is None:
-        return _report(None, "", hint)
+        return report_answer(None, "", hint)
     error = abs(float(measured_pan_deg) - commanded_deg)
-    return _report(error < 2.0, f"the shoulder is at {float(measured_pan_deg):.1f}° (within 2° of the target)", hint)
+    return report_answer(error < 2.0, f"the shoulder is at {float(measured_pan_deg):.1f}° (within 2° of the target)", hint)
 
 
 def check_resumed_recording(report, previous_total: int) -> bool:
@@ -45,18 +44,18 @@ def check_resumed_recording(report, previous_total: int) -> bool:
     hint = ("more_config = course_record_config(config); more_config.num_episodes = 2; more_config.resume = True; "
             "more = record_demonstrations(more_config)  (a new name: later cells still need `config`)")
     if report is None:
-        return _report(None, "", hint)
+        return report_answer(None, "", hint)
     ok = report.kept == 2 and report.total_episodes == previous_total + 2
-    return _report(ok, f"the dataset grew from {previous_total} to {report.total_episodes} episodes", hint)
+    return report_answer(ok, f"the dataset grew from {previous_total} to {report.total_episodes} episodes", hint)
 
 
 def check_spoiler_effects(answer: dict | None) -> bool:
     """02_record, exercise 2: which spoiler causes which failure."""
     hint = "a cube moved after the expert planned is never reached; a gripper opened in mid-air lets the cube fall"
     if answer is None:
-        return _report(None, "", hint)
+        return report_answer(None, "", hint)
     ok = answer == {"nudged_cube": "missed_grasp", "dropped_cube": "dropped_cube"}
-    return _report(ok, "a nudged cube is a missed grasp; an early release is a drop", hint)
+    return report_answer(ok, "a nudged cube is a missed grasp; an early release is a drop", hint)
 
 
 def pan_swings(dataset) -> np.ndarray:
@@ -65,6 +64,8 @@ def pan_swings(dataset) -> np.ndarray:
     It depends on where the cube was, so it differs between episodes (their lengths may not: the
     scripted expert takes the same time for every scene).
     """
+    from course_lib.datasets import episode_frames  # LeRobot's dataset stack: only loaded when needed
+
     swings = [np.ptp(episode_frames(dataset, episode)["action"][:, 0]) for episode in range(dataset.num_episodes)]
     return np.asarray(swings)
 
@@ -74,11 +75,11 @@ def check_widest_pan_swing(answer: int | None, dataset) -> bool:
     hint = ('episode_frames(dataset, ep)["action"][:, 0] is episode ep\'s shoulder_pan target; its max − min is '
             "the swing; np.argmax over the episodes' swings gives the index")
     if answer is None:
-        return _report(None, "", hint)
+        return report_answer(None, "", hint)
     swings = pan_swings(dataset)
     widest = int(np.argmax(swings))
     ok = int(answer) == widest
-    return _report(ok, f"episode {widest} turns the shoulder through {swings[widest]:.1f}°, the widest", hint)
+    return report_answer(ok, f"episode {widest} turns the shoulder through {swings[widest]:.1f}°, the widest", hint)
 
 
 def check_spoiled_tracking(tracking_ok: bool | None) -> bool:
@@ -86,23 +87,23 @@ def check_spoiled_tracking(tracking_ok: bool | None) -> bool:
     hint = ("spoiled = dict(first); spoiled['action'] = first['action'].copy(); spoiled['action'][:, 2] += 30; "
             "then call check_tracking on it")
     if tracking_ok is None:
-        return _report(None, "", hint)
-    return _report(not tracking_ok, "the check caught the shifted elbow column", hint)
+        return report_answer(None, "", hint)
+    return report_answer(not tracking_ok, "the check caught the shifted elbow column", hint)
 
 
 def check_best_step(answer: int | None, result) -> bool:
     """04_finetune, exercise 1: the step of the kept checkpoint."""
     hint = "the training result has best_step; the validation loss can rise again after it (over-fitting)"
     if answer is None:
-        return _report(None, "", hint)
-    return _report(int(answer) == result.best_step, f"step {result.best_step} had the lowest validation loss", hint)
+        return report_answer(None, "", hint)
+    return report_answer(int(answer) == result.best_step, f"step {result.best_step} had the lowest validation loss", hint)
 
 
 def check_wilson(interval) -> bool:
     """04_finetune, exercise 2: the 95 % Wilson interval of 8/10."""
     hint = "wilson_interval(8, 10) from course_lib.evaluate; it is wide: (0.49, 0.94)"
     if interval is None:
-        return _report(None, "", hint)
+        return report_answer(None, "", hint)
     low, high = interval
     ok = abs(low - 0.490) < 0.005 and abs(high - 0.943) < 0.005
-    return _report(ok, "8/10 is compatible with 49–94 %: it overlaps 6/10's interval, so no clear winner", hint)
+    return report_answer(ok, "8/10 is compatible with 49–94 %: it overlaps 6/10's interval, so no clear winner", hint)
