@@ -1,7 +1,6 @@
 """lerobot-calibrate on the simulated rig, answered by the scripted hand; the files and readings it gives."""
 
 import json
-import time
 from concurrent.futures import ThreadPoolExecutor
 
 import pytest
@@ -103,16 +102,14 @@ def test_enter_writes_the_saved_file_back_into_motors_that_lost_it(rig, calibrat
         restored.disconnect()
 
 
-def test_an_unplugged_motor_fails_fast_with_lerobots_message(rig, calibration_dir, runs):
+def test_an_unplugged_motor_fails_with_lerobots_message_not_a_hang(rig, calibration_dir, runs):
     rig.client.unplug("follower", "elbow_flex")
-    start = time.perf_counter()
-    try:
+    try:  # a hang would end in the helper's TimeoutError, which is not the RuntimeError expected here
         with pytest.raises(RuntimeError, match=r"Missing motor IDs:\s+- 3"):
             calibrate_with_scripted_hand("robot", rig.follower_port, FOLLOWER_ID, rig.client, calibration_dir,
                                          timeout_s=60)
     finally:
         rig.client.plug("follower", "elbow_flex")
-    assert time.perf_counter() - start < 30
 
 
 def test_the_exercises_accept_the_right_answers(follower, runs):

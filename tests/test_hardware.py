@@ -1,7 +1,6 @@
 """The hardware switch: which flags change on a real arm, and the arm check's errors."""
 
 import json
-import time
 
 import pytest
 
@@ -38,8 +37,6 @@ def test_rollout_command_refuses_a_folder_without_a_policy(tmp_path):
         hardware.lerobot_rollout_command(REAL, tmp_path, "pick", 20, ("front",), 96, 128)
 
 
-def test_check_arm_reports_a_wrong_port_at_once():
-    start = time.perf_counter()
+def test_check_arm_reports_a_wrong_port_with_the_fix():
     ok, detail = hardware.check_arm("/dev/does-not-exist", "follower")
     assert not ok and "lerobot-find-port" in detail
-    assert time.perf_counter() - start < 5

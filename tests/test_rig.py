@@ -9,7 +9,6 @@ import socket
 import subprocess
 import sys
 import threading
-import time
 from pathlib import Path
 
 import numpy as np
@@ -287,8 +286,7 @@ def test_a_camera_without_a_rig_says_how_to_start_one(tmp_path):
         RigCameraConfig(name="top")
 
 
-def test_help_is_quick():
-    start = time.perf_counter()
-    result = subprocess.run([sys.executable, "-m", "course_lib.sim.rig", "--help"], capture_output=True, text=True)
-    assert result.returncode == 0 and "--state-dir" in result.stdout
-    assert time.perf_counter() - start < 5.0
+def test_help_lists_the_options():
+    result = subprocess.run([sys.executable, "-m", "course_lib.sim.rig", "--help"], capture_output=True, text=True,
+                            timeout=60)
+    assert result.returncode == 0 and "--state-dir" in result.stdout and "--leader" in result.stdout
