@@ -134,6 +134,10 @@ def default_hub_offline() -> None:
         os.environ["HF_HUB_OFFLINE"] = "1"
 
 
+DATA_DIR = Path(__file__).resolve().parent.parent / "data"
+"""The checkout's ``data/`` folder of small shipped assets (the course is installed editable)."""
+
+
 def _repo_root() -> Path | None:
     """The checkout this package lives in, when installed in editable mode (the course default)."""
     candidate = Path(__file__).resolve().parent.parent

@@ -14,7 +14,6 @@ import json
 from collections.abc import Iterable
 from dataclasses import dataclass
 from functools import cache
-from pathlib import Path
 
 from lerobot.motors.feetech.tables import (
     STS_SMS_SERIES_BAUDRATE_TABLE,
@@ -22,9 +21,10 @@ from lerobot.motors.feetech.tables import (
     STS_SMS_SERIES_ENCODINGS_TABLE,
 )
 
+from course_lib.config import DATA_DIR
 from course_lib.sim.feetech.protocol import BROADCAST_ID, InstructionError
 
-FACTORY_FILE = Path(__file__).resolve().parents[3] / "data" / "sts3215_factory.json"
+FACTORY_FILE = DATA_DIR / "sts3215_factory.json"
 
 EEPROM_END = 40
 

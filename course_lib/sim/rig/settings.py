@@ -12,9 +12,9 @@ import json
 from dataclasses import dataclass, fields
 from pathlib import Path
 
-from course_lib.config import load_config
+from course_lib.config import DATA_DIR, load_config
 
-SETTINGS_PATH = Path(__file__).resolve().parents[3] / "data" / "rig.json"
+SETTINGS_PATH = DATA_DIR / "rig.json"
 ARMS: tuple[str, ...] = ("follower", "leader")
 LEADER_MODES: tuple[str, ...] = ("hand", "expert")  # who moves the leader arm
 START_HINT = "start it with: python -m course_lib.sim.rig"
