@@ -19,7 +19,6 @@ from typing import Any
 
 import numpy as np
 
-from course_lib.scheduling import normal_priority
 from course_lib.sim.rig.protocol import read_message, write_message
 from course_lib.sim.rig.settings import START_HINT, StateFolder, load_settings
 
@@ -197,7 +196,6 @@ def start_rig(state_dir: Path | str | None = None, leader: str = "hand",
     owner = state.running_pid()
     if owner is not None:
         raise RuntimeError(f"a rig (pid {owner}) already runs on {state.path}: use it, or stop it first")
-    normal_priority()  # the rig's threads must share the CPU fairly with the driver that talks to it
     with open(state.log, "wb") as log:
         process = subprocess.Popen(
             [sys.executable, "-m", "course_lib.sim.rig", "--state-dir", str(state.path), "--leader", leader,
