@@ -108,3 +108,12 @@ def test_new_words_reach_the_model_as_pieces_of_its_tokenizer():
     tokenizer = AutoTokenizer.from_pretrained(DATA_DIR / "smolvlm_tiny")
     pieces = instruction_tokens(instruction, tokenizer)
     assert "".join(pieces).replace("Ġ", " ").strip() == instruction
+
+
+def test_an_expert_asked_for_more_scenes_than_it_was_given_says_so():
+    from course_lib.evaluate.suites import ExpertPolicy
+    from course_lib.rollout import seeded_scenes
+
+    expert = ExpertPolicy(seeded_scenes("red", 1))
+    with pytest.raises(ValueError, match="given 1 more scene"):
+        expert.reset(2)

@@ -138,6 +138,9 @@ class ExpertPolicy:
     def reset(self, n_envs: int) -> None:
         from course_lib.sim import SO100Sim, ScriptedExpert
 
+        if len(self.pending) < n_envs:
+            raise ValueError(f"the expert was given {len(self.pending)} more scene(s) but asked to play {n_envs}: "
+                             "make a new ExpertPolicy(scenes) with the scenes you pass to run_episodes")
         batch, self.pending = self.pending[:n_envs], self.pending[n_envs:]
         self.experts = []
         for scene in batch:
