@@ -63,7 +63,8 @@ class Sizes:
     """Demonstrations in the red-cube dataset notebook 04 trains on. Measured at workshop scale: ACT from the
     camera reached 21/100 with 50 of them, 70/100 with 200 and 71/100 with 400, for the same 24 minutes of
     training. So no scale uses fewer than 200: with 50 the camera policy has not learned to find the cube.
-    Retrained on a newly recorded 200 (same settings, after the scene gained the parked cubes): 46/100."""
+    Those ran 15 actions of each 30-action chunk. Retrained on a newly recorded 200 (same settings, after
+    the scene gained the parked cubes): 46/100 running 15, 74/100 running the whole chunk (the default now)."""
     record_height: int
     """Camera resolution of the course dataset: small on CPU, where training cost grows with pixels."""
     record_width: int
@@ -118,7 +119,11 @@ SIZES: dict[str, Sizes] = {
         train={
             "act": TrainSizes(steps=3000, batch_size=16, eval_every=250, warmup_steps=100, policy_options={
                 "dim_model": 128, "dim_feedforward": 512, "n_heads": 4, "n_encoder_layers": 2,
-                "n_vae_encoder_layers": 2, "chunk_size": 30, "n_action_steps": 15}),
+                # The whole chunk runs before the next prediction, as LeRobot's ACT default does (100/100).
+                # Measured on the camera policy (same checkpoint, same seeded scenes): 74/100 running
+                # all 30, 46/100 running 15; 0/30 running 5 or 1 (it hesitates over the cube). Each new
+                # prediction from one frame must guess how far a move has got; fewer guesses, fewer misses.
+                "n_vae_encoder_layers": 2, "chunk_size": 30, "n_action_steps": 30}),
             "diffusion": TrainSizes(steps=1500, batch_size=16, eval_every=250, warmup_steps=100, policy_options={
                 "down_dims": (64, 128, 256), "diffusion_step_embed_dim": 64, "crop_shape": (84, 112),
                 "num_inference_steps": 10, "noise_scheduler_type": "DDIM"}),
