@@ -79,7 +79,7 @@ def measure_latency(policy, observations: dict[str, np.ndarray], task: str, n_ca
     ``policy`` is a :class:`~course_lib.rollout.BatchPolicy`; ``observations`` one batch of them
     (:func:`sim_observations` makes a real one). It is reset once, before the warm-up, so the timed
     calls run on as in an episode: choose ``n_calls`` to span several chunks (ACT at workshop scale
-    predicts a chunk every 15 steps).
+    predicts a chunk every 30 steps).
     """
     if n_calls < 1 or warmup < 0:
         raise ValueError(f"need n_calls >= 1 and warmup >= 0, got {n_calls} and {warmup}")
