@@ -50,6 +50,7 @@ from course_lib.deploy.policies import N_JOINTS, POLICY_KINDS, ChunkPolicy, load
 from course_lib.deploy.protocol import (
     PROTOCOL_VERSION, Message, ProtocolError, decode, describe_address, encode, parse_tcp_address, recv_message,
 )
+from course_lib.scheduling import normal_priority
 
 MAX_SOCKET_PATH_BYTES = 107  # sockaddr_un holds 108 bytes, the last one a NUL
 MAX_ERROR_CHARS = 2000  # an error reply stays far below the protocol's header limit
@@ -402,6 +403,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str]) -> int:
     args = build_parser().parse_args(argv)
+    normal_priority()  # started from a thread a video encoder made real-time, its threads would starve the rest
     return serve_until_interrupted(load_chunk_policy(args.kind, args.policy, delay_s=args.delay_s), args)
 
 
