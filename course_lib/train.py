@@ -82,6 +82,9 @@ RESUME_MAY_CHANGE = ("max_steps_this_run", "num_workers", "threads", "wandb", "d
                      "output_dir")
 """Fields that do not change what is learned, so a resumed run may set them differently. ``output_dir``
 is where the saved config was found, so it is the same run wherever the folder was copied to."""
+INFERENCE_OPTIONS = ("n_action_steps", "temporal_ensemble_coeff")
+"""``policy_options`` that only change how the trained policy acts (how many actions of each predicted
+chunk run), not what it learns: a resumed run may set them differently."""
 
 
 # ── Configuration ───────────────────────────────────────────────────────────────────────────
@@ -125,6 +128,12 @@ class TrainConfig:
     device: str = "auto"
     mixed_precision: Literal["no", "bf16", "fp16"] | None = None
     """``None`` lets ``accelerate launch --mixed_precision ...`` (or its saved config) decide."""
+    image_transforms: bool = False
+    """Augment the training frames as ``lerobot-train --dataset.image_transforms.enable=true`` does: each
+    frame gets up to three of LeRobot's jitters (brightness, contrast, saturation, hue, sharpness, and a
+    ±5° / ±5 % affine move), so the policy cannot lean on one exact light or camera pose. Validation
+    frames are never augmented. Off by default: the workshop camera ACT trained with it for the same
+    3000 steps scored 40/100 against 74/100 without (notebook 04)."""
     policy_options: dict[str, Any] = field(default_factory=dict)
     """Extra fields of LeRobot's ``ACTConfig`` / ``DiffusionConfig`` (``dim_model``, ``chunk_size``…)."""
     threads: int | None = None
@@ -351,7 +360,7 @@ def unread_videos(policy_config, dataset: LeRobotDataset) -> list[str]:
 
 
 def episode_dataset(config: TrainConfig, episodes: list[int], delta_timestamps: dict,
-                    skip_videos: list[str] = ()) -> LeRobotDataset:
+                    skip_videos: list[str] = (), image_transforms: Callable | None = None) -> LeRobotDataset:
     """The frames of ``episodes``, without decoding the videos in ``skip_videos``.
 
     LeRobotDataset 0.6.1 decodes every video its metadata lists for each sample, read or not:
@@ -363,13 +372,21 @@ def episode_dataset(config: TrainConfig, episodes: list[int], delta_timestamps: 
 
     dataset = LeRobotDataset(
         config.repo_id or f"local/{Path(config.dataset_root).name}", root=config.dataset_root,
-        episodes=episodes, return_uint8=True,
+        episodes=episodes, return_uint8=True, image_transforms=image_transforms,
         delta_timestamps={key: value for key, value in (delta_timestamps or {}).items() if key not in skip_videos}
         or None,
     )
     info = dataset.meta.info
     info.features = {key: value for key, value in info.features.items() if key not in skip_videos}
     return dataset
+
+
+def training_transforms(lerobot_config) -> Callable | None:
+    """LeRobot's image augmentation for the training frames, as its dataset factory builds it (``None`` if off)."""
+    from lerobot.transforms import ImageTransforms
+
+    transforms = lerobot_config.dataset.image_transforms
+    return ImageTransforms(transforms) if transforms.enable else None
 
 
 def spread_subset(dataset: LeRobotDataset, max_frames: int) -> torch.utils.data.Dataset:
@@ -506,10 +523,12 @@ def pipeline_config(config: TrainConfig, policy_config, train_episodes: list[int
     from lerobot.configs.train import TrainPipelineConfig
     from lerobot.optim.optimizers import AdamWConfig
     from lerobot.optim.schedulers import CosineDecayWithWarmupSchedulerConfig
+    from lerobot.transforms import ImageTransformsConfig
 
     return TrainPipelineConfig(
         dataset=DatasetConfig(repo_id=config.repo_id or f"local/{Path(config.dataset_root).name}",
-                              root=str(config.dataset_root), episodes=train_episodes),
+                              root=str(config.dataset_root), episodes=train_episodes,
+                              image_transforms=ImageTransformsConfig(enable=config.image_transforms)),
         policy=policy_config,
         output_dir=Path(config.output_dir),
         steps=config.steps,
@@ -560,10 +579,19 @@ def comparable(saved_config: dict) -> dict:
     return {**saved_config, "dataset_root": Path(saved_config["dataset_root"]).name}
 
 
+def learning_settings(values: dict) -> dict:
+    """The fields that decide what a run learns: a field that an older course version did not save takes
+    its default, and the inference-only ``policy_options`` are left out."""
+    defaults = TrainConfig(dataset_root=Path(), output_dir=Path()).to_json()
+    values = comparable({**defaults, **values})
+    options = {key: value for key, value in values["policy_options"].items() if key not in INFERENCE_OPTIONS}
+    return {**values, "policy_options": options}
+
+
 def check_same_config(config: TrainConfig, output_dir: Path) -> None:
     """Resuming is only honest with the config that wrote the checkpoints."""
-    saved = comparable(json.loads((Path(output_dir) / COURSE_CONFIG_FILE).read_text()))
-    current = comparable(config.to_json())
+    saved = learning_settings(json.loads((Path(output_dir) / COURSE_CONFIG_FILE).read_text()))
+    current = learning_settings(config.to_json())
     differing = [name for name in current if name not in RESUME_MAY_CHANGE and saved.get(name) != current[name]]
     if differing:
         details = "; ".join(f"{name}: saved {saved.get(name)!r}, now {current[name]!r}" for name in differing)
@@ -729,7 +757,8 @@ class Run:
 
         delta_timestamps = resolve_delta_timestamps(self.policy_config, full.meta)
         skip = unread_videos(self.policy_config, full)
-        self.train_set = episode_dataset(config, self.split.train, delta_timestamps, skip)
+        self.train_set = episode_dataset(config, self.split.train, delta_timestamps, skip,
+                                         training_transforms(self.lerobot_config))
         val_set = spread_subset(episode_dataset(config, self.split.val, delta_timestamps, skip), config.max_val_frames)
         self.policy = make_policy(self.policy_config, ds_meta=full.meta)
         if config.peft is not None:  # as lerobot-train does with --peft.*

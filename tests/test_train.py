@@ -96,6 +96,37 @@ def test_resume_with_another_config_names_the_differing_fields(dataset_root, tmp
         training.train(training.replace(config, lr=1e-3, batch_size=3))
 
 
+def test_resume_may_change_inference_options_and_reads_an_older_config(dataset_root, tmp_path):
+    config = tiny(dataset_root, tmp_path / "run", max_steps_this_run=2)
+    training.train(config)
+    saved_path = config.output_dir / training.COURSE_CONFIG_FILE
+    older = json.loads(saved_path.read_text())
+    del older["image_transforms"]  # a run saved before the course had this field
+    saved_path.write_text(json.dumps(older))
+    options = {**config.policy_options, "n_action_steps": 1}
+    resumed = training.train(training.replace(config, policy_options=options, max_steps_this_run=None))
+    assert resumed.final_step == config.steps
+    with pytest.raises(ValueError, match="image_transforms: saved False, now True"):
+        training.train(training.replace(config, image_transforms=True))
+
+
+def test_image_transforms_jitter_each_training_frame_as_lerobot_train_does(dataset_root, tmp_path):
+    def front_frames(run: training.Run) -> list[torch.Tensor]:
+        return [run.train_set[0]["observation.images.front"] for _ in range(5)]
+
+    plain, augmented = (training.Run(tiny(dataset_root, tmp_path / name, image_transforms=on))
+                        for name, on in (("plain", False), ("augmented", True)))
+    try:
+        assert augmented.lerobot_config.dataset.image_transforms.enable  # saved in the LeRobot config too
+        first, *again = front_frames(plain)
+        assert all(torch.equal(first, frame) for frame in again)
+        first, *again = front_frames(augmented)
+        assert not all(torch.equal(first, frame) for frame in again)
+    finally:
+        plain.close()
+        augmented.close()
+
+
 def test_a_feature_missing_from_the_dataset_is_a_clear_error(dataset_root, tmp_path):
     config = tiny(dataset_root, tmp_path / "run", features=("observation.state", "observation.images.top"))
     with pytest.raises(ValueError, match=r"observation\.images\.top.*does not have.*observation\.images\.front"):
