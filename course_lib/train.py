@@ -1061,6 +1061,8 @@ def parse_args(argv: list[str] | None = None) -> TrainConfig:
                        ("device", str), ("mixed-precision", str)):
         parser.add_argument(f"--{name}", type=kind)
     parser.add_argument("--wandb", action="store_true", help="also log to Weights & Biases")
+    parser.add_argument("--image-transforms", action="store_true",
+                        help="augment the training frames with LeRobot's image transforms")
     args = vars(parser.parse_args(argv))
     del args["traceback"]  # cli.run handles it
     fixed = {name: args.pop(name) for name in ("scale", "policy", "dataset_root", "output_dir")}

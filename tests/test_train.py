@@ -110,6 +110,12 @@ def test_resume_may_change_inference_options_and_reads_an_older_config(dataset_r
         training.train(training.replace(config, image_transforms=True))
 
 
+def test_the_command_line_turns_image_transforms_on(tmp_path):
+    argv = ["--dataset-root", str(tmp_path / "data"), "--output-dir", str(tmp_path / "run")]
+    assert not training.parse_args(argv).image_transforms
+    assert training.parse_args([*argv, "--image-transforms"]).image_transforms
+
+
 def test_image_transforms_jitter_each_training_frame_as_lerobot_train_does(dataset_root, tmp_path):
     def front_frames(run: training.Run) -> list[torch.Tensor]:
         return [run.train_set[0]["observation.images.front"] for _ in range(5)]
