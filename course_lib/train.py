@@ -581,9 +581,11 @@ def comparable(saved_config: dict) -> dict:
 
 def learning_settings(values: dict) -> dict:
     """The fields that decide what a run learns: a field that an older course version did not save takes
-    its default, and the inference-only ``policy_options`` are left out."""
+    its default, and the fields (``RESUME_MAY_CHANGE``) and ``policy_options`` (``INFERENCE_OPTIONS``)
+    that a resumed run may change are left out."""
     defaults = TrainConfig(dataset_root=Path(), output_dir=Path()).to_json()
-    values = comparable({**defaults, **values})
+    values = {name: value for name, value in comparable({**defaults, **values}).items()
+              if name not in RESUME_MAY_CHANGE}
     options = {key: value for key, value in values["policy_options"].items() if key not in INFERENCE_OPTIONS}
     return {**values, "policy_options": options}
 
@@ -592,7 +594,7 @@ def check_same_config(config: TrainConfig, output_dir: Path) -> None:
     """Resuming is only honest with the config that wrote the checkpoints."""
     saved = learning_settings(json.loads((Path(output_dir) / COURSE_CONFIG_FILE).read_text()))
     current = learning_settings(config.to_json())
-    differing = [name for name in current if name not in RESUME_MAY_CHANGE and saved.get(name) != current[name]]
+    differing = [name for name in current if saved.get(name) != current[name]]
     if differing:
         details = "; ".join(f"{name}: saved {saved.get(name)!r}, now {current[name]!r}" for name in differing)
         raise ValueError(

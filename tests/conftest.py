@@ -16,7 +16,7 @@ torch.set_num_threads(2)
 
 @pytest.fixture(autouse=True)
 def back_to_normal_priority():
-    """A test that encodes video may leave pytest's thread real-time (see ``course_lib.scheduling``);
+    """A test that encodes video may leave pytest's threads real-time (see ``course_lib.scheduling``);
     every kernel nbmake then starts would inherit it and, busy-waiting on the simulated servo bus,
     starve the rig that must answer it (CI: "There is no status packet!" in 01_calibrate)."""
     yield

@@ -26,9 +26,14 @@ def test_a_thread_started_while_the_caller_was_real_time_is_put_back_too():
     import threading
 
     release, policy_seen = threading.Event(), []
+
+    def report_own_policy_when_released() -> None:
+        release.wait(5)
+        policy_seen.append(os.sched_getscheduler(0))
+
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(10))
     try:
-        worker = threading.Thread(target=lambda: (release.wait(5), policy_seen.append(os.sched_getscheduler(0))))
+        worker = threading.Thread(target=report_own_policy_when_released)
         worker.start()
         normal_priority()
         release.set()
