@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 from dataclasses import replace
 from pathlib import Path
 
@@ -12,6 +13,7 @@ import torch
 from course_lib.vla import data as vla_data
 from course_lib.vla import train as vla_train
 from course_lib.vla.base import BaseModelConfig
+from course_lib.vla.checkpoints import CONFIG_FILE, check_resumable
 from course_lib.vla.data import VLAFrames, action_chunks, load_frames, resize_frames, split_by_episode
 from course_lib.vla.plots import plot_vla_losses
 from course_lib.vla.policy import VLAPolicy
@@ -198,6 +200,18 @@ def test_a_different_config_is_refused(pretrained):
     config, _ = pretrained
     with pytest.raises(ValueError, match=r"lr differ.*Pick a new --output-dir"):
         train_vla(replace(config, lr=config.lr / 2), progress=False)
+
+
+def test_a_setting_an_older_run_did_not_save_takes_its_default(pretrained, tmp_path):
+    config, _ = pretrained
+    older = replace(config, output_dir=tmp_path / "older")
+    older.output_dir.mkdir()
+    saved = older.to_json()
+    del saved["question_weight"]  # as if saved before the setting existed
+    (older.output_dir / CONFIG_FILE).write_text(json.dumps(saved))
+    check_resumable(older)  # this run uses the default, so it learns what the older one did
+    with pytest.raises(ValueError, match="question_weight differ"):
+        check_resumable(replace(older, question_weight=older.question_weight / 2))
 
 
 def test_nan_loss_stops_and_names_the_learning_rate(good_root, cache_dir, tmp_path):

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import shutil
+from dataclasses import MISSING, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -31,6 +32,8 @@ RUN_FILE = "vla_run.json"
 TRAINING_STATE_FILE = "training_state.pt"
 RESUME_MAY_CHANGE = ("output_dir", "threads", "max_minutes", "cache_dir")
 """Fields that do not change what is learned, so a resumed run may set them differently."""
+RUN_IDENTITY = ("output_dir", "regime", "dataset_roots", "base_dir")
+"""Fields every saved run has, which :func:`default_settings` keeps as they are (a ``lora`` run needs its base)."""
 
 
 def resolve_run_folder(folder: Path) -> Path:
@@ -107,12 +110,25 @@ def save_model(folder: Path, config: VLATrainConfig, model_config: BaseModelConf
     partial.rename(folder)
 
 
+def default_settings(config: VLATrainConfig) -> dict:
+    """``config`` with every optional setting at its default, as ``to_json`` writes it.
+
+    A run saved by an older course version lacks the settings added since; they take these values,
+    so the run still resumes as long as it would have learned the same thing.
+    """
+    defaults = {f.name: f.default if f.default is not MISSING else f.default_factory()
+                for f in fields(config) if f.name not in RUN_IDENTITY
+                and (f.default is not MISSING or f.default_factory is not MISSING)}
+    return replace(config, **defaults).to_json()
+
+
 def check_resumable(config: VLATrainConfig) -> None:
     """Refuse to continue a run made with other settings: its checkpoint would mean something else."""
     saved_path = config.output_dir / CONFIG_FILE
     if not saved_path.is_file():
         return
-    saved, current = json.loads(saved_path.read_text()), config.to_json()
+    saved = {**default_settings(config), **json.loads(saved_path.read_text())}
+    current = config.to_json()
     differ = sorted(name for name in set(saved) | set(current)
                     if name not in RESUME_MAY_CHANGE and saved.get(name) != current.get(name))
     if differ:
