@@ -22,7 +22,7 @@ import numpy as np
 from tqdm.auto import tqdm
 
 from course_lib.evaluate import DEFAULT_START_SEED, EvalResult, wilson_interval
-from course_lib.evaluate.failures import GroundTruth, classify_failure, tilt
+from course_lib.evaluate.failures import FirstClose, GroundTruth, classify_failure, first_close, tilt
 
 if TYPE_CHECKING:
     from course_lib.sim.look import Look
@@ -94,6 +94,8 @@ class EpisodeOutcome:
     """The control step where the failure happened (see ``classify_failure``); ``None`` on success."""
     time_to_success_s: float | None = None
     """Simulated seconds until the cube rested in the bin; ``None`` on failure."""
+    first_close: FirstClose | None = None
+    """Where the grasp point was when the jaws first closed (``None``: they never did), success or not."""
 
 
 def render_settings(policy, image_size: tuple[int, int] | None = None) -> tuple[tuple[int, int], tuple[str, ...]]:
@@ -159,7 +161,8 @@ def _outcome(scene: Scene, success: bool, trace: list[GroundTruth], control_dt: 
     return EpisodeOutcome(scene, success, len(trace), wrong_cube=trace[-1].other_in_bin,
                           failure_mode=failure.mode if failure else None,
                           failure_step=failure.step if failure else None,
-                          time_to_success_s=len(trace) * control_dt if success else None)
+                          time_to_success_s=len(trace) * control_dt if success else None,
+                          first_close=first_close(trace))
 
 
 def _run_batch(policy: BatchPolicy, envs: _Envs, scenes: list[Scene]) -> list[EpisodeOutcome]:

@@ -8,9 +8,11 @@ from course_lib.evaluate.failures import (
     FAILURE_MODES,
     SLIP_STEPS,
     Failure,
+    FirstClose,
     GroundTruth,
     classify_failure,
     count_failures,
+    first_close,
     tilt,
 )
 
@@ -48,6 +50,31 @@ def test_a_grasp_point_never_over_the_cube_is_never_reached_even_if_the_jaws_clo
 def test_closing_over_but_high_above_the_cube_is_closed_too_early():
     trace = [at(), at(grasp=HOVER), at(grasp=HOVER, gripper=19.0), at(grasp=PINCH, gripper=0.0)]
     assert classify_failure(trace, False) == Failure("closed_too_early", 3)
+
+
+def test_first_close_says_when_and_where_the_jaws_first_closed():
+    trace = [at(), at(grasp=HOVER), at(grasp=HOVER, gripper=19.0), at(grasp=PINCH, gripper=0.0)]
+    closed = first_close(trace)
+    assert closed.step == 3 and closed.distance == pytest.approx(0.0) and closed.height == pytest.approx(0.0475)
+    assert not closed.can_pinch
+    assert first_close([at(), at(grasp=PINCH, gripper=17.5)]).can_pinch
+    assert first_close([at(), at(grasp=HOVER)]) is None  # the jaws never closed
+
+
+def test_the_first_close_plot_puts_each_closing_episode_on_both_panels():
+    from types import SimpleNamespace
+
+    from course_lib.evaluate import plot_first_close
+
+    episodes = [SimpleNamespace(success=True, failure_mode=None, first_close=FirstClose(70, 0.004, 0.005)),
+                SimpleNamespace(success=False, failure_mode="closed_too_early", first_close=FirstClose(62, 0.02, 0.02)),
+                SimpleNamespace(success=False, failure_mode="never_reached", first_close=None)]
+    fig = plot_first_close(episodes)
+    heights = [collection.get_offsets()[:, 1].tolist() for collection in fig.axes[0].collections]
+    assert heights == [[0.5], [2.0]]  # centimetres; the episode that never closed is left out
+    assert [text.get_text() for text in fig.axes[1].get_legend().get_texts()] == ["success (1)", "closed too early (1)"]
+    nothing_closed = plot_first_close(episodes[2:])
+    assert "the jaws never closed" in nothing_closed.axes[0].texts[0].get_text()
 
 
 def test_closing_where_the_cube_can_be_pinched_but_never_lifting_it_is_a_timeout():

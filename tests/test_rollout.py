@@ -100,6 +100,7 @@ def test_closing_the_jaws_above_the_cube_is_closed_too_early():
     outcomes = run_episodes(CloseAbove(scenes), scenes, image_size=(24, 32), episode_length=70, progress=False)
     assert outcomes[0].failure_mode == "closed_too_early"
     assert CloseAbove.HOVER_STEPS < outcomes[0].failure_step < 70
+    assert outcomes[0].first_close.step == outcomes[0].failure_step and outcomes[0].first_close.height > 0.04
 
 
 def test_a_sampling_policy_draws_the_same_noise_on_every_run_of_the_same_scenes():

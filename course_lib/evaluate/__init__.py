@@ -3,7 +3,7 @@
 - :mod:`~course_lib.evaluate.success_rate`: LeRobot's own ``eval_policy`` on the simulated env;
 - :mod:`~course_lib.evaluate.stats`: the success rate's 95 % Wilson interval;
 - :mod:`~course_lib.evaluate.paired`: two policies on the same seeds, compared (exact McNemar test);
-- :mod:`~course_lib.evaluate.failures`: why an episode failed, from the simulator's ground truth;
+- :mod:`~course_lib.evaluate.failures`: why an episode failed, and where the jaws first closed, from the simulator's ground truth;
 - :mod:`~course_lib.evaluate.checkpoints`: finding and loading a trained policy;
 - :mod:`~course_lib.evaluate.offline`: action error on held-out dataset episodes, every frame, against success;
 - :mod:`~course_lib.evaluate.latency`: is each control step fast enough for 30 Hz (the worst one too)?
@@ -24,12 +24,20 @@ from course_lib.evaluate.checkpoints import (
     resolve_checkpoint,
 )
 from course_lib.evaluate.command import main
-from course_lib.evaluate.failures import FAILURE_MODES, Failure, GroundTruth, classify_failure, count_failures
+from course_lib.evaluate.failures import (
+    FAILURE_MODES,
+    Failure,
+    FirstClose,
+    GroundTruth,
+    classify_failure,
+    count_failures,
+    first_close,
+)
 from course_lib.evaluate.latency import LatencyReport, measure_latency, plot_latency, sim_observations
 from course_lib.evaluate.offline import OfflineError, offline_error, plot_offline_vs_success
 from course_lib.evaluate.outcomes import Trial, TrialLog, outcome_widget
 from course_lib.evaluate.paired import PairedComparison, mcnemar_exact, paired_comparison
-from course_lib.evaluate.plots import plot_failure_modes, plot_success_rates
+from course_lib.evaluate.plots import plot_failure_modes, plot_first_close, plot_success_rates
 from course_lib.evaluate.stats import EvalResult, wilson_interval
 from course_lib.evaluate.success_rate import (
     DEFAULT_START_SEED,
@@ -44,10 +52,10 @@ from course_lib.evaluate.success_rate import (
 
 __all__ = [
     "CHECKPOINT_LINKS", "DEFAULT_START_SEED", "FAILURE_MODES", "PRETRAINED_MODEL_DIR", "RUN_FILE", "EvalResult",
-    "Failure", "GroundTruth", "LatencyReport", "OfflineError", "PairedComparison", "Trial", "TrialLog",
+    "Failure", "FirstClose", "GroundTruth", "LatencyReport", "OfflineError", "PairedComparison", "Trial", "TrialLog",
     "check_episode_counts", "classify_failure", "count_failures", "env_config_for", "episode_frames", "evaluate",
-    "evaluate_vla", "first_episode_camera", "is_vla_run", "load_merged_adapter", "load_policy", "main",
+    "evaluate_vla", "first_close", "first_episode_camera", "is_vla_run", "load_merged_adapter", "load_policy", "main",
     "mcnemar_exact", "measure_latency", "offline_error", "outcome_widget", "paired_comparison",
-    "per_step_bars_hidden", "plot_failure_modes", "plot_latency", "plot_offline_vs_success", "plot_success_rates",
+    "per_step_bars_hidden", "plot_failure_modes", "plot_first_close", "plot_latency", "plot_offline_vs_success", "plot_success_rates",
     "resolve_checkpoint", "sim_observations", "wilson_interval",
 ]

@@ -96,6 +96,31 @@ def tilt(quaternion: np.ndarray) -> float:
     return float(np.arccos(min(1.0, np.max(np.abs(up_in_cube)))))
 
 
+class FirstClose(NamedTuple):
+    """Where the grasp point was when the jaws first closed: the moment most camera-policy failures are decided."""
+
+    step: int
+    """The control step (1 = the first)."""
+    distance: float
+    """Metres across the table from the grasp point to the target cube's centre."""
+    height: float
+    """Metres of the grasp point above the target cube's centre."""
+
+    @property
+    def can_pinch(self) -> bool:
+        """Whether closing there can pinch the cube (within ``GRASP_XY_TOLERANCE`` and ``GRASP_HEIGHT_TOLERANCE``)."""
+        return self.distance <= GRASP_XY_TOLERANCE and self.height <= GRASP_HEIGHT_TOLERANCE
+
+
+def first_close(trace: Sequence[GroundTruth]) -> FirstClose | None:
+    """Where the jaws first closed (crossed ``CLOSED_OPENING``) in ``trace``, or ``None`` if they never did."""
+    step = _first_step(np.array([state.gripper < CLOSED_OPENING for state in trace]))
+    if step is None:
+        return None
+    state = trace[step - 1]
+    return FirstClose(step, _horizontal_distance(state), _height_above_cube(state))
+
+
 def classify_failure(trace: Sequence[GroundTruth], success: bool) -> Failure | None:
     """Why an episode with this per-step ``trace`` failed, or ``None`` if it succeeded."""
     if success:
@@ -110,9 +135,9 @@ def classify_failure(trace: Sequence[GroundTruth], success: bool) -> Failure | N
         return Failure("never_reached", last_step)
     lifted = _lifted(trace)
     if not lifted.any():
-        closed = _first_step(np.array([state.gripper < CLOSED_OPENING for state in trace]))
-        if closed and not _can_pinch(trace[closed - 1]):
-            return Failure("closed_too_early", closed)
+        closed = first_close(trace)
+        if closed and not closed.can_pinch:
+            return Failure("closed_too_early", closed.step)
         return Failure("timeout", last_step)
     edge = _edge_grasp_step(trace, lifted)
     if edge:
@@ -147,11 +172,6 @@ def _height_above_cube(state: GroundTruth) -> float:
 
 def _over_cube(state: GroundTruth) -> bool:
     return _horizontal_distance(state) <= REACH_XY and _height_above_cube(state) <= REACH_HEIGHT
-
-
-def _can_pinch(state: GroundTruth) -> bool:
-    """Whether closing the jaws here can pinch the cube between them."""
-    return _horizontal_distance(state) <= GRASP_XY_TOLERANCE and _height_above_cube(state) <= GRASP_HEIGHT_TOLERANCE
 
 
 def _other_cube_taken(trace: Sequence[GroundTruth]) -> np.ndarray:

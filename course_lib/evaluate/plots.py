@@ -1,6 +1,8 @@
-"""Success rates side by side, each with its interval; why each policy failed, mode by mode."""
+"""Success rates side by side, each with its interval; why each policy failed, mode by mode; where the jaws closed."""
 
 from __future__ import annotations
+
+from collections.abc import Sequence
 
 from course_lib.evaluate.stats import EvalResult
 
@@ -59,6 +61,47 @@ def plot_failure_modes(counts: dict[str, dict[str, int]]):
     ax.invert_yaxis()
     if modes:
         ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=8, title="failure mode")
+    fig.tight_layout()
+    plt.close(fig)  # shown once, as the cell's value
+    return fig
+
+
+def plot_first_close(outcomes: Sequence, control_hz: float = 30.0, title: str = ""):
+    """When and where the jaws first closed in each episode, coloured by how the episode ended.
+
+    ``outcomes`` are ``course_lib.rollout.EpisodeOutcome``s. Left: the grasp point's height above the cube's
+    centre; right: its distance from the centre across the table; both against the time of closing. Below
+    the dashed lines closing can pinch the cube. Failures that close at the same moment as one another, but
+    above the lines, close on a schedule instead of on what the camera shows.
+    """
+    import matplotlib.pyplot as plt
+
+    from course_lib.evaluate.failures import FAILURE_MODES, GRASP_HEIGHT_TOLERANCE, GRASP_XY_TOLERANCE
+
+    closed = [outcome for outcome in outcomes if outcome.first_close is not None]
+    colors = plt.get_cmap("tab10")
+    groups = {"success": [o for o in closed if o.success]}
+    groups |= {mode: [o for o in closed if o.failure_mode == mode] for mode in FAILURE_MODES}
+    fig, axes = plt.subplots(1, 2, figsize=(10, 3.6), sharex=True)
+    panels = ((axes[0], "height", GRASP_HEIGHT_TOLERANCE, "grasp point above the cube centre (cm)"),
+              (axes[1], "distance", GRASP_XY_TOLERANCE, "grasp point to cube centre, across (cm)"))
+    for ax, field, tolerance, label in panels:
+        ax.axhline(100 * tolerance, color="grey", linestyle="--", linewidth=1)
+        for name, group in groups.items():
+            if group:
+                color = "black" if name == "success" else colors(FAILURE_MODES.index(name))  # modes as plot_failure_modes
+                ax.scatter([o.first_close.step / control_hz for o in group],
+                           [100 * getattr(o.first_close, field) for o in group], s=14, color=color,
+                           marker="o" if name == "success" else "x", label=f"{name.replace('_', ' ')} ({len(group)})")
+        ax.set_xlabel("time the jaws first closed (s)")
+        ax.set_ylabel(label)
+        if not closed:
+            ax.text(0.5, 0.5, f"the jaws never closed\nin these {len(outcomes)} episodes", transform=ax.transAxes,
+                    ha="center", va="center")
+    if closed:
+        axes[1].legend(loc="upper left", bbox_to_anchor=(1.01, 1), fontsize=8, title="episode")
+    if title:
+        fig.suptitle(title)
     fig.tight_layout()
     plt.close(fig)  # shown once, as the cell's value
     return fig
