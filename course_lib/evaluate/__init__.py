@@ -3,7 +3,8 @@
 - :mod:`~course_lib.evaluate.success_rate`: LeRobot's own ``eval_policy`` on the simulated env;
 - :mod:`~course_lib.evaluate.stats`: the success rate's 95 % Wilson interval;
 - :mod:`~course_lib.evaluate.paired`: two policies on the same seeds, compared (exact McNemar test);
-- :mod:`~course_lib.evaluate.failures`: why an episode failed, and where the jaws first closed, from the simulator's ground truth;
+- :mod:`~course_lib.evaluate.failures`: why an episode failed and where the jaws first closed, from the
+  simulator's ground truth;
 - :mod:`~course_lib.evaluate.checkpoints`: finding and loading a trained policy;
 - :mod:`~course_lib.evaluate.offline`: action error on held-out dataset episodes, every frame, against success;
 - :mod:`~course_lib.evaluate.latency`: is each control step fast enough for 30 Hz (the worst one too)?
@@ -56,6 +57,7 @@ __all__ = [
     "check_episode_counts", "classify_failure", "count_failures", "env_config_for", "episode_frames", "evaluate",
     "evaluate_vla", "first_close", "first_episode_camera", "is_vla_run", "load_merged_adapter", "load_policy", "main",
     "mcnemar_exact", "measure_latency", "offline_error", "outcome_widget", "paired_comparison",
-    "per_step_bars_hidden", "plot_failure_modes", "plot_first_close", "plot_latency", "plot_offline_vs_success", "plot_success_rates",
+    "per_step_bars_hidden", "plot_failure_modes", "plot_first_close", "plot_latency", "plot_offline_vs_success",
+    "plot_success_rates",
     "resolve_checkpoint", "sim_observations", "wilson_interval",
 ]

@@ -89,7 +89,8 @@ def plot_first_close(outcomes: Sequence, control_hz: float = 30.0, title: str = 
         ax.axhline(100 * tolerance, color="grey", linestyle="--", linewidth=1)
         for name, group in groups.items():
             if group:
-                color = "black" if name == "success" else colors(FAILURE_MODES.index(name))  # modes as plot_failure_modes
+                # the failure modes take the colours plot_failure_modes gives them
+                color = "black" if name == "success" else colors(FAILURE_MODES.index(name))
                 ax.scatter([o.first_close.step / control_hz for o in group],
                            [100 * getattr(o.first_close, field) for o in group], s=14, color=color,
                            marker="o" if name == "success" else "x", label=f"{name.replace('_', ' ')} ({len(group)})")
