@@ -10,7 +10,6 @@ from __future__ import annotations
 
 import json
 import shutil
-from dataclasses import MISSING, fields, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -33,7 +32,7 @@ TRAINING_STATE_FILE = "training_state.pt"
 RESUME_MAY_CHANGE = ("output_dir", "threads", "max_minutes", "cache_dir")
 """Fields that do not change what is learned, so a resumed run may set them differently."""
 RUN_IDENTITY = ("output_dir", "regime", "dataset_roots", "base_dir")
-"""Fields every saved run has, which :func:`default_settings` keeps as they are (a ``lora`` run needs its base)."""
+"""The fields :func:`default_settings` keeps from the run: those without a default, and the base (lora needs one)."""
 
 
 def resolve_run_folder(folder: Path) -> Path:
@@ -116,10 +115,7 @@ def default_settings(config: VLATrainConfig) -> dict:
     A run saved by an older course version lacks the settings added since; they take these values,
     so the run still resumes as long as it would have learned the same thing.
     """
-    defaults = {f.name: f.default if f.default is not MISSING else f.default_factory()
-                for f in fields(config) if f.name not in RUN_IDENTITY
-                and (f.default is not MISSING or f.default_factory is not MISSING)}
-    return replace(config, **defaults).to_json()
+    return type(config)(**{name: getattr(config, name) for name in RUN_IDENTITY}).to_json()
 
 
 def check_resumable(config: VLATrainConfig) -> None:
