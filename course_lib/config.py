@@ -102,7 +102,7 @@ SIZES: dict[str, Sizes] = {
         train={
             "act": TrainSizes(steps=4, batch_size=2, eval_every=2, warmup_steps=1, policy_options={
                 "dim_model": 32, "dim_feedforward": 64, "n_heads": 2, "n_encoder_layers": 1,
-                "n_vae_encoder_layers": 1, "latent_dim": 8, "chunk_size": 10, "n_action_steps": 10}),
+                "use_vae": False, "chunk_size": 10, "n_action_steps": 10}),
             "diffusion": TrainSizes(steps=4, batch_size=2, eval_every=2, warmup_steps=1, policy_options={
                 "down_dims": (16, 32), "diffusion_step_embed_dim": 16, "n_groups": 4, "horizon": 8,
                 "n_action_steps": 4, "num_inference_steps": 2, "crop_shape": None}),
@@ -114,16 +114,17 @@ SIZES: dict[str, Sizes] = {
         record_episodes=50, single_task_episodes=200, record_height=96, record_width=128,
         lerobot_record_episodes=2, lerobot_record_episode_s=10.0,
         sanity_steps=100, eval_episodes=10,
-        # A 2-core laptop CPU, 2 threads: ACT on the front camera (96×128) + joint state runs ≈ 2.1
-        # steps/s (3000 steps ≈ 24 min); state-only inputs (PRIVILEGED_FEATURES) ≈ 3.6 steps/s at batch 32.
+        # A 2-core laptop CPU, 2 threads: ACT on the front camera (96×128) + joint state runs ≈ 1 step/s
+        # (2600 steps ≈ 45 min); state-only inputs (PRIVILEGED_FEATURES) ≈ 3.6 steps/s at batch 32.
         train={
-            "act": TrainSizes(steps=3000, batch_size=16, eval_every=250, warmup_steps=100, policy_options={
+            "act": TrainSizes(steps=2600, batch_size=16, eval_every=250, warmup_steps=100, policy_options={
                 "dim_model": 128, "dim_feedforward": 512, "n_heads": 4, "n_encoder_layers": 2,
-                # The whole chunk runs before the next prediction, as LeRobot's ACT default does (100/100).
-                # Measured on the camera policy (same checkpoint, same seeded scenes): 74/100 running
-                # all 30, 46/100 running 15; 0/30 running 5 or 1 (it hesitates over the cube). Each new
-                # prediction from one frame must guess how far a move has got; fewer guesses, fewer misses.
-                "n_vae_encoder_layers": 2, "chunk_size": 30, "n_action_steps": 30}),
+                # LeRobot's own chunk of 100 actions (3.3 s), all of them run before the next prediction,
+                # and no VAE (a scripted expert shows one way per scene). Measured on the camera policy,
+                # 100 seeded scenes: 82/100 against 74/100 for chunks of 30 with the VAE (3000 steps);
+                # running 15 of 30, 46/100; running 5 or 1, 0/30 (it hesitates over the cube). Each
+                # prediction from one frame must guess how far a move has got: fewer guesses, fewer misses.
+                "use_vae": False, "chunk_size": 100, "n_action_steps": 100}),
             "diffusion": TrainSizes(steps=1500, batch_size=16, eval_every=250, warmup_steps=100, policy_options={
                 "down_dims": (64, 128, 256), "diffusion_step_embed_dim": 64, "crop_shape": (84, 112),
                 "num_inference_steps": 10, "noise_scheduler_type": "DDIM"}),

@@ -148,7 +148,7 @@ class SafetyConfig:
     # glitch cannot fling the arm across the table in one tick.
     max_step: tuple[float, ...] = (8.0, 8.0, 8.0, 8.0, 8.0, 10.0)
     # The jaw tips reach 1 cm past the grasp point: with the gripper pointing down, a grasp point
-    # lower than this drives the tips into the table. The expert grasps at 1.4 cm.
+    # lower than this drives the tips into the table. The expert's grasp point stops at 1.05 cm.
     min_grasp_height_m: float = 0.01
     # The bin's walls and floor, from the scene. On a real rig, measure the bin and list it here.
     keep_out_boxes: tuple[KeepOutBox, ...] = field(default_factory=scene_keep_out_boxes)

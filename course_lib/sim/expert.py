@@ -21,7 +21,12 @@ from course_lib.sim.units import GRIPPER_INDEX, MOTOR_NAMES, lerobot_to_sim, sim
 ARM_JOINTS = MOTOR_NAMES[:GRIPPER_INDEX]  # the five joints that place the gripper
 
 # Heights of the grasp point above the table (metres).
-GRASP_HEIGHT = CUBE_HALF_SIZE + 0.003  # a little above the cube centre: the jaw tips clear the table
+# The grasp point goes 2 mm below the cube centre (1.05 cm above the table): the jaw tips reach
+# 1 cm past it, so they stop just above the table, and the safety layer's 1 cm floor is kept.
+# Aiming low leaves room above: a learnt policy that closes 1.5 cm or more above the centre pinches
+# nothing, while one that aims low is stopped by the table and still pinches. Measured in notebook 04:
+# with the same training, 167 of 200 scenes against 151 for an expert grasping 3 mm above the centre.
+GRASP_HEIGHT = CUBE_HALF_SIZE - 0.002
 PREGRASP_HEIGHT = 0.06
 CARRY_HEIGHT = 0.08  # the held cube clears the bin's 4.5 cm walls by 2 cm
 RELEASE_HEIGHT_ABOVE_FLOOR = CUBE_HALF_SIZE + 0.004  # low, so the cube barely drops
