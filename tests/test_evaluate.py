@@ -109,3 +109,16 @@ def test_the_checkpoint_folder_name_is_lerobots():
     from course_lib import evaluate
 
     assert evaluate.PRETRAINED_MODEL_DIR == PRETRAINED_MODEL_DIR
+
+
+def test_a_tiny_diffusion_checkpoint_is_evaluated_like_act(tmp_path, capsys):
+    """Diffusion keeps a queue of past observations and samples its actions: the same rollout must run it."""
+    root = make_synthetic_dataset(tmp_path / "dataset", episodes_per_task=2, n_frames=32)
+    config = training.preset("smoke", "diffusion", root, tmp_path / "run", steps=2, eval_every=2, device="cpu",
+                             features=("observation.state", "observation.images.front"), min_val_frames=10)
+    training.train(config)
+    result = evaluate(tmp_path / "run", n_episodes=2, episode_length=6)
+    assert result.seeds == [10_000, 10_001] and len(result.successes) == 2
+    assert evaluation.main(["--policy", str(tmp_path / "run"), "--episodes", "2", "--episode-length", "4"]) == 0
+    lines = capsys.readouterr().out.splitlines()
+    assert lines[-3].startswith("success_rate=") and lines[-1].startswith("ci_high=")
