@@ -38,11 +38,17 @@ def film_with_reset_counts(monkeypatch) -> None:
     monkeypatch.setattr(SO100PickPlaceEnv, "render", lambda self: np.full((96, 128, 3), self.resets_so_far, np.uint8))
 
 
-def test_a_tiny_checkpoint_runs_in_the_simulator(tmp_path, monkeypatch):
+def train_tiny(tmp_path, policy: str):
+    """A two-step smoke-scale run of ``policy`` on a small synthetic dataset; returns its run folder."""
     root = make_synthetic_dataset(tmp_path / "dataset", episodes_per_task=2, n_frames=32)
-    config = training.preset("smoke", "act", root, tmp_path / "run", steps=2, eval_every=2, device="cpu",
+    config = training.preset("smoke", policy, root, tmp_path / "run", steps=2, eval_every=2, device="cpu",
                              features=("observation.state", "observation.images.front"), min_val_frames=10)
     training.train(config)
+    return tmp_path / "run"
+
+
+def test_a_tiny_checkpoint_runs_in_the_simulator(tmp_path, monkeypatch):
+    train_tiny(tmp_path, "act")
     result = evaluate(tmp_path / "run", n_episodes=1, episode_length=5)
     assert len(result.successes) == 1 and result.seeds == [10_000]
     assert result.interval == wilson_interval(sum(result.successes), 1)
@@ -113,12 +119,9 @@ def test_the_checkpoint_folder_name_is_lerobots():
 
 def test_a_tiny_diffusion_checkpoint_is_evaluated_like_act(tmp_path, capsys):
     """Diffusion keeps a queue of past observations and samples its actions: the same rollout must run it."""
-    root = make_synthetic_dataset(tmp_path / "dataset", episodes_per_task=2, n_frames=32)
-    config = training.preset("smoke", "diffusion", root, tmp_path / "run", steps=2, eval_every=2, device="cpu",
-                             features=("observation.state", "observation.images.front"), min_val_frames=10)
-    training.train(config)
-    result = evaluate(tmp_path / "run", n_episodes=2, episode_length=6)
+    run = train_tiny(tmp_path, "diffusion")
+    result = evaluate(run, n_episodes=2, episode_length=6)
     assert result.seeds == [10_000, 10_001] and len(result.successes) == 2
-    assert evaluation.main(["--policy", str(tmp_path / "run"), "--episodes", "2", "--episode-length", "4"]) == 0
+    assert evaluation.main(["--policy", str(run), "--episodes", "2", "--episode-length", "4"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[-3].startswith("success_rate=") and lines[-1].startswith("ci_high=")
