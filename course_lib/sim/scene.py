@@ -244,6 +244,20 @@ class SO100Sim:
         self.data.qpos[adr : adr + 7] = (slot_x, 0.0, PARKING_Z, 1.0, 0.0, 0.0, 0.0)
         self.model.body_gravcomp[self.model.body(f"{color}_cube").id] = 1.0
 
+    def set_arm_pose(self, pose_lerobot: np.ndarray) -> None:
+        """Put the arm at ``pose_lerobot`` at once (no motion), e.g. to render a scene with the arm anywhere."""
+        self._set_arm(clip_to_limits(np.asarray(pose_lerobot, dtype=float))[0])
+        mujoco.mj_forward(self.model, self.data)
+
+    def put_in_bin(self, color: str, offset_xy: np.ndarray = (0.0, 0.0)) -> None:
+        """Lay the ``color`` cube on the bin's floor, ``offset_xy`` from its centre (a finished task, for a render)."""
+        check_color(color)
+        adr = self.model.joint(f"{color}_cube_joint").qposadr[0]
+        centre = self.bin_center()[:2] + np.asarray(offset_xy, dtype=float)
+        self.data.qpos[adr : adr + 3] = (centre[0], centre[1], self.bin_floor_height() + CUBE_HALF_SIZE)
+        self.model.body_gravcomp[self.model.body(f"{color}_cube").id] = 0.0
+        mujoco.mj_forward(self.model, self.data)
+
     def nudge_cube(self, color: str, offset_xy: np.ndarray) -> None:
         """Slide a resting cube across the table, as a bumped table would (used to spoil demos)."""
         check_color(color)

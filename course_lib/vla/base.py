@@ -1,10 +1,18 @@
 """A small LLaVA-style vision-language model, built from configs and saved like any Hugging Face model.
 
 There is no model hub in the course, so instead of downloading ``openvla/openvla-7b`` (a Llama-2 7B with
-SigLIP+DINOv2 vision towers) we assemble the same *shape* of model at toy size: a SigLIP vision tower, a
-two-layer projector and a Llama language model, wired by transformers' ``LlavaForConditionalGeneration``.
-Because it is a standard transformers model, the same ``from_pretrained`` / PEFT / bitsandbytes calls that
-work on the 7B model work on it.
+SigLIP+DINOv2 vision towers) we assemble the same *shape* of model at toy size: a vision tower, a
+two-layer projector and a Llama language model. Because it is a standard transformers model, the same
+``from_pretrained`` / PEFT / bitsandbytes calls that work on the 7B model work on it.
+
+Two vision towers, chosen by :attr:`BaseModelConfig.vision_tower`:
+
+* ``"resnet"`` (the default): a narrow timm ResNet-18 wired by transformers' ``FastVlmForConditionalGeneration``
+  (its tower is any timm model). Each cell of the last feature map is one image token: a 96-pixel image gives
+  a 3 x 3 grid. Convolutions share weights across the image, so a cube learnt in one place is recognised in
+  every other -- what a tower trained from scratch on a CPU needs (see notebook 04b for the measurement).
+* ``"vit"``: a SigLIP vision transformer wired by ``LlavaForConditionalGeneration`` (one token per patch), the
+  shape of OpenVLA's and SmolVLM's towers. Trained from scratch on a few hundred scenes it memorised them.
 
 The text tokenizer is a byte-level BPE trained on the course's instructions; the 256 action tokens are
 appended at the very end of its vocabulary so that OpenVLA's rule ``token = vocab_size - 1 - bin`` lands
@@ -22,6 +30,8 @@ from tokenizers import Tokenizer, decoders, models, pre_tokenizers, trainers
 from transformers import (
     AutoModelForImageTextToText,
     AutoProcessor,
+    FastVlmConfig,
+    FastVlmForConditionalGeneration,
     LlamaConfig,
     LlavaConfig,
     LlavaForConditionalGeneration,
@@ -30,6 +40,7 @@ from transformers import (
     PreTrainedTokenizerFast,
     SiglipImageProcessor,
     SiglipVisionConfig,
+    TimmWrapperConfig,
 )
 
 from transformers.utils import logging as transformers_logging
@@ -46,8 +57,13 @@ COURSE_FILE = "course_vla.json"
 COLOURS = ("red", "blue", "green", "yellow", "purple")  # course_lib.sim.scene.CUBE_COLORS, without importing MuJoCo
 EXTRA_COLOURS = ("orange", "pink", "white", "black")
 LM_HEAD_STD = 0.1  # with std 0.02 a tiny frozen head gives near-uniform logits and the loss stalls
-REBUILD_HINT = ("rebuild it with `python -m course_lib.vla.study --only record pretrain` (or ensure_base(config, "
+REBUILD_HINT = ("rebuild it with `python -m course_lib.vla.study --only record vlm pretrain` (or ensure_base(config, "
                 "rebuild=True) in notebook 04b)")
+LAYOUT_VERSION = 2
+"""Bumped when a saved base changes meaning: 2 = a choice of vision tower and the VLM stage's questions."""
+VISION_TOWERS = ("resnet", "vit")
+RESNET_STRIDE = 32
+"""A ResNet halves the image five times: one token per 32 x 32 pixels."""
 
 
 def action_token_name(bin_index: int) -> str:
@@ -59,9 +75,14 @@ def action_token_name(bin_index: int) -> str:
 class BaseModelConfig:
     """Sizes of the small base model. The defaults give a few million parameters, trainable on a CPU."""
 
+    vision_tower: str = "resnet"
+    """``"resnet"`` (timm ResNet-18, narrowed by ``resnet_channels``) or ``"vit"`` (SigLIP); see the module doc."""
     image_size: int = 96
+    resnet_channels: tuple[int, ...] = (32, 64, 128, 256)
+    """Widths of the ResNet's four stages: half of ResNet-18's, 2.8 M parameters, 195 ms for a forward and
+    backward pass of 16 images on one core (the full widths: 11.2 M, 570 ms)."""
     patch_size: int = 12
-    """12-pixel patches: 64 image tokens. With 8 (144 tokens) a training step took 1.5 s on one core."""
+    """ViT only: 12-pixel patches, 64 image tokens. With 8 (144 tokens) a training step took 1.5 s on one core."""
     vision_hidden: int = 128
     vision_layers: int = 3
     vision_heads: int = 4
@@ -72,17 +93,31 @@ class BaseModelConfig:
     max_text_tokens: int = 64
     seed: int = 0
 
+    def __post_init__(self) -> None:
+        self.resnet_channels = tuple(self.resnet_channels)
+        if self.vision_tower not in VISION_TOWERS:
+            raise ValueError(f"vision_tower={self.vision_tower!r} is unknown; choose one of {', '.join(VISION_TOWERS)}.")
+        if self.image_size % self.token_stride:
+            raise ValueError(f"image_size={self.image_size} is not a multiple of the {self.vision_tower} tower's "
+                             f"{self.token_stride}-pixel token stride; use {self.token_stride * max(1, self.image_size // self.token_stride)}.")
+
     @classmethod
-    def tiny(cls) -> BaseModelConfig:
+    def tiny(cls, vision_tower: str = "resnet") -> BaseModelConfig:
         """A model of a few hundred thousand parameters for tests and smoke runs (seconds, not minutes)."""
         # text widths stay multiples of 64: bitsandbytes' 4-bit CPU kernel quantizes in blocks of 64 inputs
-        return cls(image_size=32, patch_size=8, vision_hidden=32, vision_layers=1, vision_heads=2,
+        return cls(vision_tower=vision_tower, image_size=64 if vision_tower == "resnet" else 32,
+                   resnet_channels=(8, 16, 16, 32), patch_size=8, vision_hidden=32, vision_layers=1, vision_heads=2,
                    text_hidden=64, text_layers=1, text_heads=2, text_intermediate=128)
 
     @property
+    def token_stride(self) -> int:
+        """Pixels per image token along each side: the ResNet's stride or the ViT's patch."""
+        return RESNET_STRIDE if self.vision_tower == "resnet" else self.patch_size
+
+    @property
     def image_tokens(self) -> int:
-        """How many ``<image>`` positions one image occupies: one per patch."""
-        return (self.image_size // self.patch_size) ** 2
+        """How many ``<image>`` positions one image occupies: one per feature-map cell or patch."""
+        return (self.image_size // self.token_stride) ** 2
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -112,6 +147,9 @@ def instruction_corpus() -> list[str]:
         sentences.append(f"{colour} a {colour} cube the {colour} block")
     sentences.append("In: What action should the robot take to ?\nState: \nOut:")
     sentences += [f"In: Where is the {colour} cube?\nOut:" for colour in COLOURS]
+    sentences += [f"In: Is the {colour} cube in the bin?\nOut: yes no" for colour in COLOURS]
+    sentences += ["In: Which cubes are on the table?\nOut:" + "".join(f" {c}" for c in COLOURS),
+                  "In: Where is the gripper?\nOut:", "In: Is the gripper open?\nOut: yes no"]
     return sentences
 
 
@@ -148,22 +186,18 @@ def build_base_model(config: BaseModelConfig, tokenizer: PreTrainedTokenizerFast
         num_key_value_heads=config.text_heads, max_position_embeddings=1024, tie_word_embeddings=False,
         pad_token_id=tokenizer.pad_token_id, bos_token_id=tokenizer.bos_token_id, eos_token_id=tokenizer.eos_token_id,
     )
-    vision_config = SiglipVisionConfig(
-        hidden_size=config.vision_hidden, intermediate_size=4 * config.vision_hidden,
-        num_hidden_layers=config.vision_layers, num_attention_heads=config.vision_heads,
-        image_size=config.image_size, patch_size=config.patch_size,
-        vision_use_head=False,  # LLaVA reads the patch features; SigLIP's pooling head would be dead weight
-    )
-    llava_config = LlavaConfig(
-        text_config=text_config, vision_config=vision_config,
-        image_token_id=tokenizer.convert_tokens_to_ids(IMAGE), image_seq_length=config.image_tokens,
-        vision_feature_select_strategy="full", vision_feature_layer=-1, projector_hidden_act="gelu",
-        tie_word_embeddings=False,
-    )
-    llava_config.pad_token_id = tokenizer.pad_token_id
-    llava_config.bos_token_id = tokenizer.bos_token_id
-    llava_config.eos_token_id = tokenizer.eos_token_id
-    model = LlavaForConditionalGeneration(llava_config)
+    common = dict(text_config=text_config, image_token_id=tokenizer.convert_tokens_to_ids(IMAGE),
+                  image_seq_length=config.image_tokens, vision_feature_select_strategy="full", vision_feature_layer=-1,
+                  projector_hidden_act="gelu", tie_word_embeddings=False)
+    if config.vision_tower == "resnet":
+        model_config = FastVlmConfig(vision_config=resnet_tower_config(config), **common)
+        model_class = FastVlmForConditionalGeneration
+    else:
+        model_config = LlavaConfig(vision_config=siglip_tower_config(config), **common)
+        model_class = LlavaForConditionalGeneration
+    for name in ("pad_token_id", "bos_token_id", "eos_token_id"):
+        setattr(model_config, name, getattr(tokenizer, name))
+    model = model_class(model_config)
     torch.nn.init.normal_(model.lm_head.weight, std=LM_HEAD_STD)
     model.generation_config.pad_token_id = tokenizer.pad_token_id
     model.generation_config.eos_token_id = tokenizer.eos_token_id
@@ -171,14 +205,30 @@ def build_base_model(config: BaseModelConfig, tokenizer: PreTrainedTokenizerFast
     return model.eval()
 
 
+def resnet_tower_config(config: BaseModelConfig) -> TimmWrapperConfig:
+    """timm's ``resnet18`` with the stage widths of ``config``; its last feature map is the image tokens."""
+    return TimmWrapperConfig(architecture="resnet18", model_args={"channels": list(config.resnet_channels)},
+                             hidden_size=config.resnet_channels[-1], do_pooling=False, num_labels=0)
+
+
+def siglip_tower_config(config: BaseModelConfig) -> SiglipVisionConfig:
+    return SiglipVisionConfig(
+        hidden_size=config.vision_hidden, intermediate_size=4 * config.vision_hidden,
+        num_hidden_layers=config.vision_layers, num_attention_heads=config.vision_heads,
+        image_size=config.image_size, patch_size=config.patch_size,
+        vision_use_head=False,  # LLaVA reads the patch features; SigLIP's pooling head would be dead weight
+    )
+
+
 def build_processor(config: BaseModelConfig, tokenizer: PreTrainedTokenizerFast) -> LlavaProcessor:
     """Image processor + tokenizer in one object, reloadable offline with ``AutoProcessor.from_pretrained``.
 
-    The processor expands each ``<image>`` in the text to one token per patch, ``(image_size/patch)^2``.
+    The processor expands each ``<image>`` in the text to one token per patch (or ResNet cell),
+    ``(image_size/stride)^2``; LLaVA's processor serves both towers.
     """
     image_processor = SiglipImageProcessor(size={"height": config.image_size, "width": config.image_size},
                                            image_mean=[0.5, 0.5, 0.5], image_std=[0.5, 0.5, 0.5])
-    return LlavaProcessor(image_processor=image_processor, tokenizer=tokenizer, patch_size=config.patch_size,
+    return LlavaProcessor(image_processor=image_processor, tokenizer=tokenizer, patch_size=config.token_stride,
                           vision_feature_select_strategy="full", num_additional_image_tokens=0, image_token=IMAGE)
 
 
@@ -195,19 +245,23 @@ def save_base(folder: str | Path, model: PreTrainedModel, processor: LlavaProces
     processor.save_pretrained(folder)
     save_tokenizers(folder, action_tok, state_tok)
     config = config or config_of(model)
-    (folder / COURSE_FILE).write_text(json.dumps({"config": config.to_dict(), "metadata": metadata}, indent=2))
+    course_file = {"layout_version": LAYOUT_VERSION, "config": config.to_dict(), "metadata": metadata}
+    (folder / COURSE_FILE).write_text(json.dumps(course_file, indent=2))
     return folder
 
 
 def config_of(model: PreTrainedModel) -> BaseModelConfig:
     """The sizes of ``model`` as a :class:`BaseModelConfig` (seed and max_text_tokens cannot be read back)."""
     vision, text = model.config.vision_config, model.config.text_config
-    return BaseModelConfig(
-        image_size=vision.image_size, patch_size=vision.patch_size, vision_hidden=vision.hidden_size,
-        vision_layers=vision.num_hidden_layers, vision_heads=vision.num_attention_heads,
-        text_hidden=text.hidden_size, text_layers=text.num_hidden_layers, text_heads=text.num_attention_heads,
-        text_intermediate=text.intermediate_size,
-    )
+    text_sizes = dict(text_hidden=text.hidden_size, text_layers=text.num_hidden_layers,
+                      text_heads=text.num_attention_heads, text_intermediate=text.intermediate_size)
+    if vision.model_type == "timm_wrapper":
+        image_size = RESNET_STRIDE * round(model.config.image_seq_length ** 0.5)
+        return BaseModelConfig(vision_tower="resnet", image_size=image_size,
+                               resnet_channels=tuple(vision.model_args["channels"]), **text_sizes)
+    return BaseModelConfig(vision_tower="vit", image_size=vision.image_size, patch_size=vision.patch_size,
+                           vision_hidden=vision.hidden_size, vision_layers=vision.num_hidden_layers,
+                           vision_heads=vision.num_attention_heads, **text_sizes)
 
 
 def _require_files(folder: Path) -> None:
@@ -220,11 +274,15 @@ def _require_files(folder: Path) -> None:
 
 
 def load_model_config(folder: str | Path) -> BaseModelConfig:
-    """The :class:`BaseModelConfig` saved in ``course_vla.json``."""
+    """The :class:`BaseModelConfig` saved in ``course_vla.json``; an older layout is refused, naming the rebuild."""
     path = Path(folder) / COURSE_FILE
     if not path.exists():
         raise FileNotFoundError(f"{path} not found; {REBUILD_HINT}.")
-    return BaseModelConfig.from_dict(json.loads(path.read_text())["config"])
+    saved = json.loads(path.read_text())
+    if saved.get("layout_version", 1) != LAYOUT_VERSION:
+        raise ValueError(f"{Path(folder)} holds a base of layout {saved.get('layout_version', 1)} from an older course "
+                         f"version (this one reads layout {LAYOUT_VERSION}); {REBUILD_HINT}.")
+    return BaseModelConfig.from_dict(saved["config"])
 
 
 def load_metadata(folder: str | Path) -> dict:
@@ -240,6 +298,7 @@ def load_base(folder: str | Path, device: str = "cpu", quantization: int | None 
     """
     folder = Path(folder)
     _require_files(folder)
+    load_model_config(folder)  # refuses an older layout before transformers builds the wrong model
     if quantization is None:
         model = AutoModelForImageTextToText.from_pretrained(folder).to(device)
     else:

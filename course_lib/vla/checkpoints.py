@@ -31,7 +31,7 @@ RUN_FILE = "vla_run.json"
 TRAINING_STATE_FILE = "training_state.pt"
 RESUME_MAY_CHANGE = ("output_dir", "threads", "max_minutes", "cache_dir")
 """Fields that do not change what is learned, so a resumed run may set them differently."""
-RUN_IDENTITY = ("output_dir", "regime", "dataset_roots", "base_dir")
+RUN_IDENTITY = ("output_dir", "regime", "dataset_roots", "base_dir", "init_dir")
 """The fields :func:`default_settings` keeps from the run: those without a default, and the base (lora needs one)."""
 
 
@@ -42,13 +42,18 @@ def resolve_run_folder(folder: Path) -> Path:
 
 
 def fresh_model(config: VLATrainConfig, frames: VLAFrames, train_idx: np.ndarray):
-    """A new base: text tokenizer, processor, model, and tokenizers from the training frames' statistics."""
+    """A new base: model and processor (random, or a VLM stage's), and tokenizers from the frames' statistics."""
     from course_lib.vla.base import build_base_model, build_processor, instruction_corpus, train_text_tokenizer
     from course_lib.vla.data import dataset_stats
 
-    tokenizer = train_text_tokenizer(instruction_corpus())
-    processor = build_processor(config.model, tokenizer)
-    model = build_base_model(config.model, tokenizer)
+    if config.init_dir is not None:
+        from course_lib.vla.vlm import load_vlm
+
+        model, processor = load_vlm(resolve_run_folder(config.init_dir))
+    else:
+        tokenizer = train_text_tokenizer(instruction_corpus())
+        processor = build_processor(config.model, tokenizer)
+        model = build_base_model(config.model, tokenizer)
     vocab_size = model.config.text_config.vocab_size
     stats = dataset_stats(frames, train_idx)
     action_tok = ActionTokenizer.from_stats(stats["action"], vocab_size)
@@ -79,12 +84,13 @@ def resumed_model(config: VLATrainConfig, last: Path):
 
 
 def save_model(folder: Path, config: VLATrainConfig, model_config: BaseModelConfig, model, processor, action_tok,
-               state_tok, step: int, training_state: dict | None = None) -> None:
+               state_tok, step: int, training_state: dict | None = None, head=None) -> None:
     """Write a loadable model into ``folder`` (replacing it only once the new one is complete).
 
     ``pretrain``/``scratch``/``full`` save the whole model (a base others can fine-tune); ``lora``
     saves only the adapter, the tokenizers and the path of the base it belongs to.
     ``training_state`` (optimizer, step) goes in the same folder, so a resume never finds one without the other.
+    An OFT ``head`` is saved beside the weights (``oft_head.safetensors``).
     """
     import torch
 
@@ -93,7 +99,8 @@ def save_model(folder: Path, config: VLATrainConfig, model_config: BaseModelConf
 
     partial = folder.with_name(folder.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
-    run_info = {"regime": config.regime, "step": step, "chunk_size": config.chunk_size,
+    run_info = {"regime": config.regime, "step": step, "chunk_size": config.chunk_size, "head": config.head,
+                "shows_state": config.state_dropout < 1,
                 "max_text_tokens": model_config.max_text_tokens, "image_size": model_config.image_size,
                 "camera": config.camera,
                 "base_dir": None if config.base_dir is None else str(resolve_run_folder(config.base_dir).resolve())}
@@ -102,6 +109,10 @@ def save_model(folder: Path, config: VLATrainConfig, model_config: BaseModelConf
         save_tokenizers(partial, action_tok, state_tok)
     else:
         save_base(partial, model, processor, action_tok, state_tok, metadata=run_info)
+    if head is not None:
+        from course_lib.vla.oft import save_head
+
+        save_head(partial, head)
     (partial / RUN_FILE).write_text(json.dumps(run_info, indent=2))
     if training_state is not None:
         torch.save(training_state, partial / TRAINING_STATE_FILE)

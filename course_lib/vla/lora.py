@@ -33,7 +33,9 @@ TARGETS = {
     "all-linear": r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)",
 }
 FINGERPRINT_FILE = "base_fingerprint.json"
-FINGERPRINT_WEIGHTS = ("model.language_model.embed_tokens.weight", "model.vision_tower.vision_model.embeddings.patch_embedding.weight")
+FINGERPRINT_WEIGHTS = ("model.language_model.embed_tokens.weight",
+                       "model.vision_tower.vision_model.embeddings.patch_embedding.weight",  # SigLIP tower
+                       "model.vision_tower.timm_model.conv1.weight")  # ResNet tower
 CHECKSUM_RTOL = 1e-3  # tolerate a base loaded in another dtype (bf16) or device, not another base
 
 
@@ -92,7 +94,7 @@ def _architecture(model: torch.nn.Module) -> dict:
     keys = ("vocab_size", "hidden_size", "intermediate_size", "num_hidden_layers", "num_attention_heads")
     return {
         "text": {key: getattr(text, key, None) for key in keys},
-        "vision": {key: getattr(vision, key, None) for key in keys[1:] + ("image_size", "patch_size")},
+        "vision": {key: getattr(vision, key, None) for key in keys[1:] + ("image_size", "patch_size", "model_args")},
     }
 
 

@@ -29,10 +29,12 @@ class VLAPolicy:
     """Closed-loop control with a VLA: ``reset(n_envs)``, then ``act(observations, tasks)`` every step."""
 
     def __init__(self, model, processor, action_tok, state_tok, chunk_size: int, n_action_steps: int,
-                 max_text_tokens: int, image_size: int, camera: str = "front"):
+                 max_text_tokens: int, image_size: int, camera: str = "front", head=None, shows_state: bool = True):
         if not 1 <= n_action_steps <= chunk_size:
             raise ValueError(f"n_action_steps must be between 1 and chunk_size={chunk_size}, got {n_action_steps}.")
         self.model = model.eval()
+        self.head, self.shows_state = head, shows_state
+        """An OFT head (:mod:`course_lib.vla.oft`): one pass per chunk instead of token decoding; None: tokens."""
         self.processor, self.action_tok, self.state_tok = processor, action_tok, state_tok
         self.chunk_size, self.n_action_steps = chunk_size, n_action_steps
         self.max_text_tokens, self.image_size, self.camera = max_text_tokens, image_size, camera
@@ -55,6 +57,7 @@ class VLAPolicy:
         """
         from course_lib.vla.action_tokenizer import load_tokenizers
         from course_lib.vla.base import load_base
+        from course_lib.vla.oft import load_head
 
         folder = resolve_run_folder(Path(folder))
         info = run_info(folder)
@@ -76,7 +79,8 @@ class VLAPolicy:
         chunk_size = int(info["chunk_size"])
         return cls(model, processor, action_tok, state_tok, chunk_size=chunk_size,
                    n_action_steps=n_action_steps or chunk_size, max_text_tokens=int(info["max_text_tokens"]),
-                   image_size=int(processor.image_processor.size["height"]), camera=info.get("camera", "front"))
+                   image_size=int(processor.image_processor.size["height"]), camera=info.get("camera", "front"),
+                   head=load_head(folder), shows_state=bool(info.get("shows_state", True)))
 
     def reset(self, n_envs: int) -> None:
         """Empty every queue: call at the start of each batch of episodes."""
@@ -107,12 +111,16 @@ class VLAPolicy:
 
     def generate(self, images: np.ndarray, tasks: list[str], states: np.ndarray) -> np.ndarray:
         """One batched generation: (B, chunk_size, 6) actions for these frames."""
-        from course_lib.vla.inference import generate_actions
+        from course_lib.vla.inference import generate_actions, generate_oft_actions
 
         start = time.perf_counter()
-        chunks = generate_actions(self.model, self.processor, self.state_tok, self.action_tok,
-                                  resize_frames(np.asarray(images), self.image_size), tasks, states,
-                                  self.chunk_size, self.max_text_tokens)
+        frames = resize_frames(np.asarray(images), self.image_size)
+        if self.head is None:
+            chunks = generate_actions(self.model, self.processor, self.state_tok, self.action_tok, frames, tasks,
+                                      states, self.chunk_size, self.max_text_tokens, self.shows_state)
+        else:
+            chunks = generate_oft_actions(self.model, self.head, self.processor, self.state_tok, self.action_tok,
+                                          frames, tasks, states, self.chunk_size, self.max_text_tokens, self.shows_state)
         self.generation_s += time.perf_counter() - start
         self.generation_calls += 1
         self.chunks_generated += len(tasks)

@@ -87,16 +87,20 @@ def _left_pad(rows: list[list[int]], value: int) -> torch.Tensor:
 
 def build_batch(processor: LlavaProcessor, state_tok: ActionTokenizer, action_tok: ActionTokenizer,
                 images: np.ndarray, instructions: list[str], states: np.ndarray,
-                actions: np.ndarray | None = None, max_text_tokens: int = 64) -> dict[str, torch.Tensor]:
+                actions: np.ndarray | None = None, max_text_tokens: int = 64,
+                hide_state: np.ndarray | None = None) -> dict[str, torch.Tensor]:
     """Model inputs for a batch: ``input_ids``, ``attention_mask``, ``pixel_values`` (+ ``labels`` with actions).
 
     ``states`` is ``(B, 6)`` and ``actions`` ``(B, K, 6)`` in LeRobot units; actions become ``K * 6`` tokens,
-    time-major (all joints of step 0, then step 1, ...), followed by ``</s>``.
+    time-major (all joints of step 0, then step 1, ...), followed by ``</s>``. Rows where ``hide_state``
+    (B,) is true get the pad token in place of each state token: "no reading", for state dropout.
     """
     states = np.asarray(states, dtype=np.float64)
     if states.ndim != 2 or len(states) != len(instructions) or len(images) != len(instructions):
         raise ValueError(f"got {len(images)} images, {len(instructions)} instructions and states of shape {states.shape}; give one of each per example, states as (B, D).")
     state_ids = state_tok.encode(states)
+    if hide_state is not None:
+        state_ids[np.asarray(hide_state, dtype=bool)] = processor.tokenizer.pad_token_id
     targets = None if actions is None else _action_targets(action_tok, actions, len(instructions), processor.tokenizer.eos_token_id)
     prompts = []
     for index, instruction in enumerate(instructions):

@@ -1,7 +1,7 @@
 """The VLA guide's claim, measured: pretrained base + LoRA vs the same model from scratch vs ACT.
 
-``COURSE_SCALE=workshop python -m course_lib.vla.study [--only STEP ...]`` records the datasets, pretrains
-the base, fine-tunes it on N demonstrations of the held-out task (LoRA), trains the same architecture
+``COURSE_SCALE=workshop python -m course_lib.vla.study [--only STEP ...]`` records the datasets, trains the
+VLM stage on labelled renders (:mod:`course_lib.vla.vlm`), pretrains the base from it, fine-tunes it on N demonstrations of the held-out task (LoRA), trains the same architecture
 from scratch and ACT on the same N, and evaluates everything on the same seeded scenes. Each step
 resumes where a killed run stopped; results land in ``<workspace>/results/vla_study_<scale>.json`` and
 are printed as ``name=value`` lines, e.g. ``lora_n25_success_rate=…``.
@@ -34,6 +34,7 @@ class StudySizes:
 
     pretrain_episodes: int
     demos: tuple[int, ...]
+    vlm_steps: int
     pretrain_steps: int
     lora_steps: int
     scratch_steps: int
@@ -50,18 +51,18 @@ class StudySizes:
 
 
 STUDY_SIZES = {
-    "smoke": StudySizes(pretrain_episodes=8, demos=(2,), pretrain_steps=4, lora_steps=4, scratch_steps=4,
+    "smoke": StudySizes(pretrain_episodes=8, demos=(2,), vlm_steps=4, pretrain_steps=4, lora_steps=4, scratch_steps=4,
                         act_steps=4, eval_episodes=2, notebook_episodes=2, model=BaseModelConfig.tiny(), eval_every=2),
     # Measured on a 2-core CPU, one thread per run: pretraining with its questions ≈ 1.5–1.9 steps/s; the
     # shipped base stopped early at step 3000 (best at 2000) after 33 min. LoRA and scratch runs ≈ 2–3.5 steps/s.
-    "workshop": StudySizes(pretrain_episodes=180, demos=(10, 25), pretrain_steps=5000, lora_steps=1000,
+    "workshop": StudySizes(pretrain_episodes=600, demos=(10, 25, 50), vlm_steps=6000, pretrain_steps=5000, lora_steps=1000,
                            scratch_steps=1500, act_steps=1500, eval_episodes=100,
                            notebook_episodes=20),
-    "full": StudySizes(pretrain_episodes=400, demos=(10, 25, 50), pretrain_steps=30_000, lora_steps=3000,
+    "full": StudySizes(pretrain_episodes=1000, demos=(10, 25, 50), vlm_steps=30_000, pretrain_steps=30_000, lora_steps=3000,
                        scratch_steps=5000, act_steps=5000, eval_episodes=100,
                        notebook_episodes=100),
 }
-STEPS = ("record", "pretrain", "finetune", "act", "evaluate")
+STEPS = ("record", "vlm", "pretrain", "finetune", "act", "evaluate")
 SHIPPED_BASE = DATA_DIR / "vla_base"
 """The base the course ships (pretrained at workshop scale by this module; see its README.md)."""
 
@@ -71,23 +72,39 @@ def run_dir(course: CourseConfig, name: str) -> Path:
 
 
 def vla_config(course: CourseConfig, regime: str, datasets: list[Path], output: str, steps: int, lr: float,
-               base_dir: Path | None = None):
+               base_dir: Path | None = None, init_dir: Path | None = None):
     from course_lib.vla.train import VLATrainConfig
 
     sizes = STUDY_SIZES[course.scale]
     return VLATrainConfig(output_dir=run_dir(course, output), regime=regime, dataset_roots=datasets,
-                          base_dir=base_dir, model=sizes.model, steps=steps, lr=lr, threads=1,
+                          base_dir=base_dir, init_dir=init_dir, model=sizes.model, steps=steps, lr=lr, threads=1,
                           eval_every=sizes.eval_every, seed=course.seed)
 
 
+def vlm_config(course: CourseConfig):
+    from course_lib.vla.vlm import VLMStageConfig
+
+    sizes = STUDY_SIZES[course.scale]
+    small = course.scale == "smoke"
+    return VLMStageConfig(output_dir=run_dir(course, "vlm"), model=sizes.model, steps=sizes.vlm_steps, threads=1,
+                          seed=course.seed, eval_every=2 if small else 500, eval_scenes=8 if small else 300)
+
+
+def train_vlm_stage(course: CourseConfig, progress: bool = True):
+    """The VLM stage: questions about random renders, no actions (resumes a killed run)."""
+    from course_lib.vla.vlm import train_vlm
+
+    return train_vlm(vlm_config(course), progress)
+
+
 def pretrain(course: CourseConfig, progress: bool = True):
-    """The base: every pretraining task, all weights trained (resumes a killed run)."""
+    """The base: the VLM stage's weights trained on every pretraining task (resumes a killed run)."""
     from course_lib.vla.train import train_vla
 
     sizes = STUDY_SIZES[course.scale]
     root = pretraining_config(course, sizes.pretrain_episodes).root
     return train_vla(vla_config(course, "pretrain", [root], "vla_pretrain", sizes.pretrain_steps,
-                                sizes.pretrain_lr), progress)
+                                sizes.pretrain_lr, init_dir=run_dir(course, "vlm") / "best"), progress)
 
 
 def ensure_base(course: CourseConfig, rebuild: bool = False, progress: bool = True) -> Path:
@@ -99,6 +116,7 @@ def ensure_base(course: CourseConfig, rebuild: bool = False, progress: bool = Tr
     if not rebuild and (SHIPPED_BASE / "config.json").is_file():
         return SHIPPED_BASE
     ensure_recorded(pretraining_config(course, STUDY_SIZES[course.scale].pretrain_episodes), progress)
+    train_vlm_stage(course, progress)
     return pretrain(course, progress).best_dir
 
 
@@ -147,23 +165,33 @@ Measured success over seeded episodes (`python -m course_lib.vla.study --only ev
 """
 
 
+FINETUNE_REGIMES = ("lora", "oft", "full", "scratch")
+"""``oft`` is LoRA with OpenVLA-OFT's parallel continuous head (:mod:`course_lib.vla.oft`) on the same base."""
+
+
 def finetune(course: CourseConfig, demos: int, regime: str, progress: bool = True, base_dir: Path | None = None):
-    """``lora`` on the base, or ``scratch`` (the same architecture, fresh), on ``demos`` held-out demonstrations.
+    """``lora``, ``oft`` or ``full`` on the base, or ``scratch`` (the same architecture, fresh), on ``demos``
+    held-out demonstrations.
 
     ``base_dir`` defaults to the study's own pretraining run; the notebook passes the shipped base
-    (its runs are then named ``vla_lora_shipped_n<demos>``).
+    (its runs are then named ``vla_<regime>_shipped_n<demos>``).
     """
+    from dataclasses import replace
+
     from course_lib.vla.train import train_vla
 
+    if regime not in FINETUNE_REGIMES:
+        raise ValueError(f"unknown fine-tuning regime {regime!r}; choose one of {', '.join(FINETUNE_REGIMES)}")
     sizes = STUDY_SIZES[course.scale]
     root = finetuning_config(course, demos).root
-    if regime == "lora":
-        name = f"vla_lora_n{demos}" if base_dir is None else f"vla_lora_shipped_n{demos}"
-        config = vla_config(course, "lora", [root], name, sizes.lora_steps, sizes.lora_lr,
-                            base_dir=base_dir or run_dir(course, "vla_pretrain") / "best")
-    else:
-        config = vla_config(course, "scratch", [root], f"vla_scratch_n{demos}", sizes.scratch_steps, sizes.scratch_lr)
-    return train_vla(config, progress)
+    name = f"vla_{regime}_n{demos}" if base_dir is None else f"vla_{regime}_shipped_n{demos}"
+    if regime == "scratch":
+        return train_vla(vla_config(course, "scratch", [root], f"vla_scratch_n{demos}", sizes.scratch_steps,
+                                    sizes.scratch_lr), progress)
+    config = vla_config(course, "full" if regime == "full" else "lora", [root], name, sizes.lora_steps,
+                        sizes.scratch_lr if regime == "full" else sizes.lora_lr,
+                        base_dir=base_dir or run_dir(course, "vla_pretrain") / "best")
+    return train_vla(replace(config, head="oft") if regime == "oft" else config, progress)
 
 
 def train_act(course: CourseConfig, demos: int):
@@ -215,8 +243,8 @@ def conditions(course: CourseConfig) -> dict[str, tuple]:
     table: dict[str, tuple] = {"base_held_out": (base, "vla", held_out_scenes(n)),
                                "base_pretraining_tasks": (base, "vla", pretraining_scenes(n))}
     for demos in sizes.demos:
-        table[f"lora_n{demos}"] = (run_dir(course, f"vla_lora_n{demos}"), "vla", held_out_scenes(n))
-        table[f"scratch_n{demos}"] = (run_dir(course, f"vla_scratch_n{demos}"), "vla", held_out_scenes(n))
+        for regime in FINETUNE_REGIMES:
+            table[f"{regime}_n{demos}"] = (run_dir(course, f"vla_{regime}_n{demos}"), "vla", held_out_scenes(n))
         table[f"act_n{demos}"] = (run_dir(course, f"act_green_n{demos}"), "act", held_out_scenes(n))
     largest = max(sizes.demos)
     table[f"lora_n{largest}_pretraining_tasks"] = (run_dir(course, f"vla_lora_n{largest}"), "vla", pretraining_scenes(n))
@@ -270,11 +298,13 @@ def run_study(course: CourseConfig, steps: tuple[str, ...] = STEPS, progress: bo
         ensure_recorded(pretraining_config(course, sizes.pretrain_episodes), progress)
         for demos in sizes.demos:
             ensure_recorded(finetuning_config(course, demos), progress)
+    if "vlm" in steps:
+        print(train_vlm_stage(course, progress))
     if "pretrain" in steps:
         print(pretrain(course, progress))
     if "finetune" in steps:
         for demos in sizes.demos:
-            for regime in ("lora", "scratch"):
+            for regime in FINETUNE_REGIMES:
                 print(finetune(course, demos, regime, progress))
     if "act" in steps:
         for demos in sizes.demos:

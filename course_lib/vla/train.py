@@ -51,6 +51,7 @@ from course_lib.vla.checkpoints import (CONFIG_FILE, FRESH_REGIMES, PROGRESS_FIL
                                        check_resumable, fresh_model, load_pretrained, resolve_run_folder,
                                        resumed_model, save_model)
 from course_lib.vla.lora import LoraSettings
+from course_lib.vla.oft import HEADS
 from course_lib.vla.prompt import IGNORE_INDEX
 
 if TYPE_CHECKING:
@@ -77,10 +78,19 @@ class VLATrainConfig:
     dataset_roots: list[Path]
     base_dir: Path | None = None
     """The pretrained base (a ``best/`` folder or a run folder) for ``full`` and ``lora``."""
+    init_dir: Path | None = None
+    """``pretrain`` only: start from this VLM-stage checkpoint (:mod:`course_lib.vla.vlm`) instead of random
+    weights, as OpenVLA starts from a pretrained VLM. Its architecture replaces ``model``."""
     model: BaseModelConfig = field(default_factory=BaseModelConfig)
     """Architecture of a fresh model (``pretrain``/``scratch``); ignored when loading ``base_dir``."""
     chunk_size: int = 10
     """Actions predicted per call: 10 × 6 = 60 action tokens."""
+    state_dropout: float = 0.0
+    """Share of training prompts whose joint state is hidden (:func:`course_lib.vla.prompt.build_batch`):
+    0 shows it always, 1 never (then the policy never shows it either, as OpenVLA's prompt has no state)."""
+    head: str = "tokens"
+    """How actions come out: ``"tokens"`` (OpenVLA: 256 bins as tokens, decoded one by one) or ``"oft"``
+    (OpenVLA-OFT: the whole chunk in one pass through a continuous head, L1 loss; :mod:`course_lib.vla.oft`)."""
     batch_size: int = 16
     lr: float = 3e-4
     weight_decay: float = 0.0
@@ -111,6 +121,7 @@ class VLATrainConfig:
         self.output_dir = Path(self.output_dir)
         self.dataset_roots = [Path(root) for root in self.dataset_roots]
         self.base_dir = None if self.base_dir is None else Path(self.base_dir)
+        self.init_dir = None if self.init_dir is None else Path(self.init_dir)
         self.cache_dir = None if self.cache_dir is None else Path(self.cache_dir)
         self.validate()
 
@@ -118,12 +129,17 @@ class VLATrainConfig:
         """Refuse settings that cannot work, naming the option to change."""
         if self.regime not in REGIMES:
             raise ValueError(f"Unknown regime {self.regime!r}; choose one of {', '.join(REGIMES)}.")
+        if self.head not in HEADS:
+            raise ValueError(f"Unknown head {self.head!r}; choose one of {', '.join(HEADS)}.")
         if self.regime not in FRESH_REGIMES and self.base_dir is None:
             raise ValueError(f"The {self.regime} regime fine-tunes a pretrained base: pass --base-dir "
                              "(base_dir=) pointing at a pretraining run's best/ folder.")
         if self.regime in FRESH_REGIMES and self.base_dir is not None:
             raise ValueError(f"The {self.regime} regime builds a fresh model and would ignore base_dir; drop "
                              "--base-dir, or choose --regime full or lora to fine-tune that base.")
+        if self.init_dir is not None and self.regime != "pretrain":
+            raise ValueError(f"init_dir (--init-dir) starts a pretraining run from a VLM stage; the {self.regime} "
+                             "regime does not take it.")
         if not self.dataset_roots:
             raise ValueError("No dataset given: pass --datasets with at least one LeRobot dataset folder.")
         for name in ("chunk_size", "batch_size", "steps", "eval_every", "patience", "max_val_frames"):
@@ -131,6 +147,8 @@ class VLATrainConfig:
                 raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}.")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, got {self.lr}.")
+        if not 0 <= self.state_dropout <= 1:
+            raise ValueError(f"state_dropout must be between 0 and 1, got {self.state_dropout}.")
         if self.max_minutes is not None and self.max_minutes <= 0:
             raise ValueError(f"max_minutes must be positive (or None for no limit), got {self.max_minutes}.")
 
@@ -217,13 +235,26 @@ def random_shift(images: np.ndarray, rng: np.random.Generator, max_shift: int = 
 
 
 def make_batch(run: Run, indices: np.ndarray, augment: bool) -> dict[str, torch.Tensor]:
+    """Prompts for these frames; with the token head also their action tokens as labels (OFT needs none)."""
     from course_lib.vla.prompt import build_batch
 
     images = run.frames.images[indices]
     if augment:
         images = random_shift(images, run.rng)
+    actions = None if run.head is not None else run.chunks[indices]
+    dropout = run.config.state_dropout if augment else float(run.config.state_dropout >= 1)
+    hide = run.rng.random(len(indices)) < dropout
     return build_batch(run.processor, run.state_tok, run.action_tok, images, run.frames.instructions(indices),
-                       run.frames.states[indices], run.chunks[indices], run.model_config.max_text_tokens)
+                       run.frames.states[indices], actions, run.model_config.max_text_tokens, hide)
+
+
+def action_loss(run: Run, batch: dict[str, torch.Tensor], indices: np.ndarray) -> torch.Tensor:
+    """Cross-entropy on the action tokens, or OFT's L1 on the continuous chunk."""
+    if run.head is None:
+        return run.model(**batch).loss
+    from course_lib.vla.oft import l1_loss
+
+    return l1_loss(run.model, run.head, batch, run.chunks[indices], run.action_tok, run.processor.tokenizer.pad_token_id)
 
 
 def question_batch(run: Run, indices: np.ndarray) -> dict[str, torch.Tensor]:
@@ -242,6 +273,33 @@ def validation_subset(val_idx: np.ndarray, max_frames: int) -> np.ndarray:
 
 
 # ── The run ─────────────────────────────────────────────────────────────────────────────────
+
+
+def action_head(config: VLATrainConfig, model, last: Path):
+    """The OFT head of a run (resumed, the base's, or new), or None for token decoding."""
+    from course_lib.vla.oft import load_head, new_head
+
+    if config.head != "oft":
+        return None
+    if (last / TRAINING_STATE_FILE).is_file():
+        return load_head(last)
+    base_head = None if config.base_dir is None else load_head(resolve_run_folder(config.base_dir))
+    return base_head or new_head(model)
+
+
+def keep_frozen_norms_still(model: torch.nn.Module) -> None:
+    """Put every batch-norm layer whose weights are frozen into eval mode.
+
+    ``model.train()`` makes batch norm update its running statistics from each batch even when its weights
+    do not train: under LoRA the frozen ResNet tower would drift from the statistics the base learnt with
+    and see the new task's frames differently. Frozen means frozen, statistics included.
+    """
+    import torch
+
+    for module in model.modules():
+        if isinstance(module, torch.nn.modules.batchnorm._BatchNorm) and not any(
+                parameter.requires_grad for parameter in module.parameters()):
+            module.eval()
 
 
 def learning_rate(step: int, config: VLATrainConfig) -> float:
@@ -288,16 +346,21 @@ class Run:
             self.model, self.processor, self.action_tok, self.state_tok = fresh_model(config, self.frames, self.train_idx)
         else:
             self.model, self.processor, self.action_tok, self.state_tok = load_pretrained(config)
+        self.head = action_head(config, self.model, last)
         self.clipped = clipped_fraction(self.action_tok, self.state_tok, self.frames, self.train_idx)
         self.question_idx, self.val_question_idx = self.question_frames(val_idx)
         self.val_where_mm: list[tuple[int, float]] = []
         self.trainable, self.total = count_parameters(self.model)
-        self.optimizer = torch.optim.AdamW([p for p in self.model.parameters() if p.requires_grad],
-                                           lr=config.lr, weight_decay=config.weight_decay)
+        self.optimizer = torch.optim.AdamW(self.trainable_parameters(), lr=config.lr, weight_decay=config.weight_decay)
         if (last / TRAINING_STATE_FILE).is_file():
             self.restore(last)
         config.output_dir.mkdir(parents=True, exist_ok=True)
         (config.output_dir / CONFIG_FILE).write_text(json.dumps(config.to_json(), indent=2))
+
+    def trainable_parameters(self) -> list[torch.nn.Parameter]:
+        """The model's unfrozen weights, and the OFT head's when there is one."""
+        head = [] if self.head is None else list(self.head.parameters())
+        return [p for p in self.model.parameters() if p.requires_grad] + head
 
     def question_frames(self, val_idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Training and (at most 64) validation frames whose cube position is known, when questions are asked."""
@@ -310,6 +373,8 @@ class Run:
         """The model's sizes (image size, prompt length): the fresh config's, or the loaded base's."""
         from course_lib.vla.base import load_model_config
 
+        if self.config.init_dir is not None:
+            return load_model_config(resolve_run_folder(self.config.init_dir))
         if self.config.regime in FRESH_REGIMES:
             return self.config.model
         return load_model_config(resolve_run_folder(self.config.base_dir))
@@ -338,11 +403,14 @@ class Run:
         import torch
 
         self.model.train()
+        keep_frozen_norms_still(self.model)
         indices = self.rng.choice(self.train_idx, size=self.config.batch_size)
         batch = make_batch(self, indices, self.config.augment)
         for group in self.optimizer.param_groups:
             group["lr"] = learning_rate(self.step, self.config)
-        loss = self.model(**batch).loss
+        if self.head is not None:
+            self.head.train()
+        loss = action_loss(self, batch, indices)
         if len(self.question_idx):
             questions = self.rng.choice(self.question_idx, size=self.config.batch_size)
             loss = loss + self.config.question_weight * self.model(**question_batch(self, questions)).loss
@@ -350,8 +418,7 @@ class Run:
             return loss.item()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_([p for p in self.model.parameters() if p.requires_grad],
-                                       self.config.grad_clip_norm)
+        torch.nn.utils.clip_grad_norm_(self.trainable_parameters(), self.config.grad_clip_norm)
         self.optimizer.step()
         self.step += 1
         return loss.detach().item()
@@ -361,9 +428,12 @@ class Run:
 
         Teacher-forced: each token is predicted from the true tokens before it, the same quantity
         the training loss measures. The error decodes the argmax among the action tokens only.
+        With the OFT head: (its L1 loss, the error of its one-pass chunk).
         """
         import torch
 
+        if self.head is not None:
+            return self.evaluate_oft()
         self.model.eval()
         first, last = self.action_tok.token_range
         total_loss, total_tokens, errors = 0.0, 0, []
@@ -381,6 +451,19 @@ class Run:
                 tokens = predicted[is_action].reshape(len(indices), self.config.chunk_size, -1).numpy()
                 errors.append(np.abs(self.action_tok.decode(tokens) - self.chunks[indices]).mean(axis=(1, 2)))
         return total_loss / total_tokens, float(np.concatenate(errors).mean())
+
+    def evaluate_oft(self) -> tuple[float, float]:
+        from course_lib.vla.oft import generate_chunk, normalise
+
+        losses, errors = [], []
+        for start in range(0, len(self.val_idx), self.config.batch_size):
+            indices = self.val_idx[start:start + self.config.batch_size]
+            chunks = generate_chunk(self.model, self.head, make_batch(self, indices, augment=False),
+                                    self.config.chunk_size, self.processor.tokenizer.pad_token_id, self.action_tok)
+            target = self.chunks[indices]
+            losses.append(np.abs(normalise(self.action_tok, chunks) - normalise(self.action_tok, target)).mean(axis=(1, 2)))
+            errors.append(np.abs(chunks - target).mean(axis=(1, 2)))
+        return float(np.concatenate(losses).mean()), float(np.concatenate(errors).mean())
 
     def where_error_mm(self) -> float:
         """Mean distance (mm) between where the model says the named cube is and where it is."""
@@ -402,7 +485,7 @@ class Run:
 
     def save(self, name: str, training_state: dict | None = None) -> None:
         save_model(self.config.output_dir / name, self.config, self.model_config, self.model, self.processor,
-                   self.action_tok, self.state_tok, self.step, training_state)
+                   self.action_tok, self.state_tok, self.step, training_state, self.head)
 
     def checkpoint(self) -> None:
         """``last/`` with the optimizer state, then ``progress.json``: what a resume needs."""
@@ -488,21 +571,26 @@ def parse_args(argv: list[str] | None = None) -> VLATrainConfig:
     parser.add_argument("--datasets", type=Path, nargs="+", required=True, help="LeRobot dataset folders")
     parser.add_argument("--output-dir", type=Path, required=True)
     parser.add_argument("--base-dir", type=Path, help="the pretrained base, for --regime full or lora")
+    parser.add_argument("--init-dir", type=Path, help="--regime pretrain: start from this VLM-stage checkpoint")
     parser.add_argument("--cache-dir", type=Path, help="where decoded frames are cached")
     parser.add_argument("--tiny", action="store_true", help="the tiny test architecture (BaseModelConfig.tiny())")
+    parser.add_argument("--vision-tower", choices=["resnet", "vit"], default="resnet", help="a fresh model's tower")
     parser.add_argument("--no-augment", action="store_true", help="no random image shifts")
     parser.add_argument("--lora-r", type=cli.at_least(1), help=f"LoRA rank (default {LoraSettings.r})")
     parser.add_argument("--lora-targets", choices=["attention", "all-linear"], help="layers that get adapters")
     parser.add_argument("--camera", help="camera the model sees (default front)")
+    parser.add_argument("--head", choices=HEADS, help="tokens (OpenVLA) or oft (OpenVLA-OFT's parallel L1 head)")
     positive, counts = cli.at_least(1), cli.at_least(0)
     for name, kind in (("steps", positive), ("batch-size", positive), ("chunk-size", positive), ("lr", float),
+                       ("state-dropout", float),
                        ("weight-decay", float), ("warmup-steps", counts), ("eval-every", positive),
                        ("patience", positive), ("max-minutes", float), ("seed", int), ("threads", positive),
                        ("question-weight", float)):
         parser.add_argument(f"--{name}", type=kind)
     args = vars(parser.parse_args(argv))
     del args["traceback"]  # cli.run handles it
-    model = BaseModelConfig.tiny() if args.pop("tiny") else BaseModelConfig()
+    tower = args.pop("vision_tower")
+    model = BaseModelConfig.tiny(tower) if args.pop("tiny") else BaseModelConfig(vision_tower=tower)
     augment = not args.pop("no_augment")
     lora_options = {name: args.pop(f"lora_{name}") for name in ("r", "targets")}
     lora = replace(LoraSettings(), **{name: value for name, value in lora_options.items() if value is not None})

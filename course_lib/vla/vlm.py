@@ -1,0 +1,383 @@
+"""The VLM stage: teach the base to see on labelled renders before it ever sees an action.
+
+OpenVLA starts from Prismatic, SmolVLA from SmolVLM2: vision-language models that already find and name
+objects. The course's base starts from random weights, so it gets the same start the same way -- a plain
+image-text model trained on questions about scenes (:mod:`course_lib.vla.renders`, :mod:`course_lib.vla.questions`),
+with no action in sight. Its vision tower then already localises cubes of every colour when the robot
+demonstrations arrive (``VLATrainConfig.init_dir``), and the action data only has to teach the motion.
+
+The run resumes after a kill (``last/`` holds the optimizer and the step), keeps the model that locates cubes
+best on scenes no training shard holds (``best/``), and reports, on those unseen scenes, the quantities a
+learner can read: how far off its "where is the <colour> cube?" answers are in millimetres, per colour, and
+how often it answers the yes/no and "which cubes" questions right.
+
+Command line (the study runs it with these settings; ``--minutes`` bounds a notebook's wait)::
+
+    python -m course_lib.vla.vlm --output-dir workspace/checkpoints/vlm_resnet --steps 6000 --threads 1
+    python -m course_lib.vla.vlm --output-dir workspace/checkpoints/vlm_vit --vision-tower vit --steps 6000
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import math
+import statistics
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from course_lib import cli
+from course_lib.vla.base import COLOURS, BaseModelConfig
+
+log = logging.getLogger(__name__)
+
+VLM_FILE = "vlm_progress.json"
+STATE_FILE = "training_state.pt"
+
+
+@dataclass
+class VLMStageConfig:
+    """One VLM-stage run: the architecture, how long, and how many scenes it draws."""
+
+    output_dir: Path
+    model: BaseModelConfig = field(default_factory=BaseModelConfig)
+    steps: int = 6000
+    batch_size: int = 32
+    lr: float = 1e-3
+    warmup_steps: int = 200
+    final_lr_fraction: float = 0.05
+    grad_clip_norm: float = 1.0
+    scene_passes: int = 4
+    """Times each rendered scene is used on average (with a ±4 px shift each time): 6000 steps of 32 at 4
+    passes draw 48 shards, 48,000 different scenes."""
+    eval_every: int = 500
+    eval_scenes: int = 300
+    max_minutes: float | None = None
+    seed: int = 0
+    threads: int | None = None
+    render_cache: Path | None = None
+    """Where rendered shards are cached (``None``: ``<output_dir>/../render_cache``)."""
+
+    def __post_init__(self) -> None:
+        self.output_dir = Path(self.output_dir)
+        self.render_cache = None if self.render_cache is None else Path(self.render_cache)
+        for name in ("steps", "batch_size", "scene_passes", "eval_every", "eval_scenes"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}.")
+        if not self.lr > 0:
+            raise ValueError(f"lr must be positive, got {self.lr}.")
+
+    @property
+    def cache(self) -> Path:
+        return self.render_cache or self.output_dir.parent / "render_cache"
+
+    def shard_for_step(self, step: int) -> int:
+        """Which training shard step ``step`` draws from: a new shard every SHARD_SIZE * passes / batch steps."""
+        from course_lib.vla.renders import SHARD_SIZE
+
+        return step * self.batch_size // (SHARD_SIZE * self.scene_passes)
+
+    def to_json(self) -> dict:
+        values = {**asdict(self), "model": self.model.to_dict()}
+        return json.loads(json.dumps(values, default=str))
+
+
+# ── Measuring what it sees ──────────────────────────────────────────────────────────────────
+
+
+def model_images(processor, images: np.ndarray) -> np.ndarray:
+    """Renders resized to the model's input, with the function the datasets and the policy use."""
+    from course_lib.vla.data import resize_frames
+
+    return resize_frames(images, processor.image_processor.size["height"])
+
+
+def localisation_errors_mm(model, processor, images: np.ndarray, renders, batch_size: int = 64) -> np.ndarray:
+    """(N, 5) error (mm) of "where is the <colour> cube?" for every cube in each scene; NaN where absent."""
+    from course_lib.vla.questions import ask_where
+
+    errors = np.full(renders.cube_xy.shape[:2], np.nan)
+    scenes, colours = np.nonzero(np.isfinite(renders.cube_xy[..., 0]))
+    for start in range(0, len(scenes), batch_size):
+        rows, cols = scenes[start:start + batch_size], colours[start:start + batch_size]
+        answers = ask_where(model, processor, images[rows], [COLOURS[c] for c in cols])
+        errors[rows, cols] = 1000 * np.linalg.norm(answers - renders.cube_xy[rows, cols], axis=1)
+    return errors
+
+
+def answer_accuracy(model, processor, images: np.ndarray, renders, kind: str, batch_size: int = 64) -> float:
+    """Share of scenes where the greedy answer to a ``kind`` question ("open", "in_bin", "colours") is exactly right."""
+    import torch
+
+    from course_lib.vla.questions import scene_question
+
+    rng = np.random.default_rng(0)
+    right = 0
+    model.eval()
+    for start in range(0, len(renders), batch_size):
+        indices = np.arange(start, min(start + batch_size, len(renders)))
+        pairs = [scene_question(processor, renders, int(i), kind, rng) for i in indices]
+        for (prompt, answer), index in zip(pairs, indices):
+            tokens = torch.tensor([prompt])
+            pixels = _pixels(processor, images[index:index + 1])
+            with torch.no_grad():
+                out = model.generate(input_ids=tokens, attention_mask=torch.ones_like(tokens), pixel_values=pixels,
+                                     max_new_tokens=len(answer), do_sample=False)
+            right += out[0, len(prompt):].tolist() == answer
+    return right / len(renders)
+
+
+def _pixels(processor, images: np.ndarray):
+    from course_lib.vla.prompt import pixel_values_from_frames
+
+    return pixel_values_from_frames(processor, images)
+
+
+def vision_report(model, processor, renders, accuracy_scenes: int = 100) -> dict:
+    """What the model sees on ``renders``: localisation error per colour (mean, p90) and answer accuracies."""
+    images = model_images(processor, renders.images)
+    errors = localisation_errors_mm(model, processor, images, renders)
+    found = errors[np.isfinite(errors)]
+    report = {"where_mm_mean": float(found.mean()), "where_mm_p90": float(np.quantile(found, 0.9)),
+              "where_mm_by_colour": {c: _mean_of_finite(errors[:, i]) for i, c in enumerate(COLOURS)},
+              "scenes": len(renders)}
+    subset = _first(renders, accuracy_scenes)
+    for kind in ("open", "in_bin", "colours"):
+        report[f"{kind}_accuracy"] = answer_accuracy(model, processor, images[:len(subset)], subset, kind)
+    return report
+
+
+def _mean_of_finite(values: np.ndarray) -> float:
+    """Mean over the scenes that hold this colour; NaN when none does."""
+    found = values[np.isfinite(values)]
+    return float(found.mean()) if len(found) else math.nan
+
+
+def _first(renders, n: int):
+    from course_lib.vla.renders import Renders
+
+    return Renders(**{name: value[:n] for name, value in vars(renders).items()})
+
+
+# ── The run ─────────────────────────────────────────────────────────────────────────────────
+
+
+@dataclass
+class VLMStageResult:
+    output_dir: Path
+    step: int
+    best_step: int | None
+    best_where_mm: float
+    history: list[dict]
+    stop_reason: str
+    wall_s: float
+    step_ms: float
+
+    @property
+    def best_dir(self) -> Path:
+        return self.output_dir / "best"
+
+    def __str__(self) -> str:
+        return (f"vlm: {self.stop_reason} at step {self.step} after {self.wall_s / 60:.1f} min ({self.step_ms:.0f} "
+                f"ms/step); best where-error {self.best_where_mm:.1f} mm on unseen scenes at step {self.best_step}; "
+                f"kept: {self.best_dir}")
+
+
+class VLMRun:
+    """The model, its optimizer, the current shard and the fixed unseen scenes it is measured on."""
+
+    def __init__(self, config: VLMStageConfig, progress: bool):
+        import torch
+
+        from course_lib.vla.base import build_base_model, build_processor, instruction_corpus, train_text_tokenizer
+        from course_lib.vla.renders import fresh_scenes
+
+        self.config, self.progress = config, progress
+        if config.threads:
+            torch.set_num_threads(config.threads)
+        torch.manual_seed(config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        last = config.output_dir / "last"
+        if (last / STATE_FILE).is_file():
+            self.check_same_config()
+            self.model, self.processor = load_vlm(last)
+        else:
+            tokenizer = train_text_tokenizer(instruction_corpus())
+            self.model, self.processor = build_base_model(config.model, tokenizer), build_processor(config.model, tokenizer)
+        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr)
+        self.step, self.history, self.best = 0, [], (math.inf, None)
+        if (last / STATE_FILE).is_file():
+            self.restore(last)
+        self.eval_renders = fresh_scenes(config.eval_scenes)
+        self.shard_index, self.shard, self.shard_images = -1, None, None
+        config.output_dir.mkdir(parents=True, exist_ok=True)
+        (config.output_dir / "vlm_config.json").write_text(json.dumps(config.to_json(), indent=2))
+
+    def check_same_config(self) -> None:
+        saved = json.loads((self.config.output_dir / "vlm_config.json").read_text())
+        current = self.config.to_json()
+        differ = sorted(k for k in current if k not in ("output_dir", "threads", "max_minutes", "render_cache")
+                        and saved.get(k) != current[k])
+        if differ:
+            raise ValueError(f"{self.config.output_dir} holds a VLM run with other settings ({', '.join(differ)} "
+                             "differ). Pick a new --output-dir, or delete that folder to start over.")
+
+    def restore(self, last: Path) -> None:
+        import torch
+
+        state = torch.load(last / STATE_FILE, weights_only=True)
+        self.optimizer.load_state_dict(state["optimizer"])
+        torch.set_rng_state(state["torch_rng"])
+        saved = json.loads((self.config.output_dir / VLM_FILE).read_text())
+        self.step, self.history = saved["step"], saved["history"]
+        self.best = (saved["best_where_mm"], saved["best_step"])
+        self.rng.bit_generator.state = saved["numpy_rng"]
+        log.info("Resuming %s at step %d.", self.config.output_dir, self.step)
+
+    def current_shard(self):
+        from course_lib.vla.renders import load_shard
+
+        index = self.config.shard_for_step(self.step)
+        if index != self.shard_index:
+            self.shard = load_shard(self.config.cache, index)
+            self.shard_images = model_images(self.processor, self.shard.images)
+            self.shard_index = index
+        return self.shard, self.shard_images
+
+    def train_step(self) -> float:
+        import torch
+
+        from course_lib.vla.questions import scene_question_batch
+        from course_lib.vla.train import learning_rate, random_shift
+
+        renders, images = self.current_shard()
+        self.model.train()
+        indices = self.rng.integers(0, len(renders), size=self.config.batch_size)
+        batch = scene_question_batch(self.processor, random_shift(images[indices], self.rng), renders, indices, self.rng)
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate(self.step, self.config)
+        loss = self.model(**batch).loss
+        if not torch.isfinite(loss):
+            return loss.item()
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip_norm)
+        self.optimizer.step()
+        self.step += 1
+        return loss.detach().item()
+
+    def evaluate_and_save(self, loss: float) -> dict:
+        import torch
+
+        report = {"step": self.step, "train_loss": loss, **vision_report(self.model, self.processor, self.eval_renders)}
+        self.history.append(report)
+        if report["where_mm_mean"] < self.best[0]:
+            self.best = (report["where_mm_mean"], self.step)
+            save_vlm(self.config.output_dir / "best", self.model, self.processor, self.config, self.step)
+        save_vlm(self.config.output_dir / "last", self.model, self.processor, self.config, self.step,
+                 {"optimizer": self.optimizer.state_dict(), "torch_rng": torch.get_rng_state()})
+        progress = {"step": self.step, "history": self.history, "best_where_mm": self.best[0],
+                    "best_step": self.best[1], "numpy_rng": self.rng.bit_generator.state}
+        (self.config.output_dir / VLM_FILE).write_text(json.dumps(progress, indent=2))
+        return report
+
+
+def save_vlm(folder: Path, model, processor, config: VLMStageConfig, step: int, training_state: dict | None = None) -> None:
+    """Weights (safetensors), processor and sizes, replaced only once complete; a VLA pretraining run starts from it."""
+    import shutil
+
+    import torch
+
+    from course_lib.vla.base import COURSE_FILE, LAYOUT_VERSION
+
+    partial = folder.with_name(folder.name + ".partial")
+    shutil.rmtree(partial, ignore_errors=True)
+    model.save_pretrained(partial, safe_serialization=True)
+    processor.save_pretrained(partial)
+    metadata = {"stage": "vlm", "step": step, "steps": config.steps, "seed": config.seed}
+    (partial / COURSE_FILE).write_text(json.dumps({"layout_version": LAYOUT_VERSION, "config": config.model.to_dict(),
+                                                   "metadata": metadata}, indent=2))
+    if training_state is not None:
+        torch.save(training_state, partial / STATE_FILE)
+    shutil.rmtree(folder, ignore_errors=True)
+    partial.rename(folder)
+
+
+def load_vlm(folder: Path):
+    """``(model, processor)`` of a VLM-stage checkpoint (or of any saved base: its vision-language part)."""
+    from transformers import AutoModelForImageTextToText, AutoProcessor
+
+    from course_lib.vla.base import load_model_config
+
+    load_model_config(folder)  # an older layout is refused with the rebuild command
+    processor = AutoProcessor.from_pretrained(folder)
+    processor.tokenizer.padding_side = "left"
+    return AutoModelForImageTextToText.from_pretrained(folder), processor
+
+
+def train_vlm(config: VLMStageConfig, progress: bool = True) -> VLMStageResult:
+    """Train on render questions, measure on unseen scenes every ``eval_every`` steps; resumes from ``last/``."""
+    from tqdm.auto import tqdm
+
+    start = time.perf_counter()
+    run = VLMRun(config, progress)
+    deadline = None if config.max_minutes is None else start + 60 * config.max_minutes
+    step_times, stop_reason, loss = [], "finished", math.nan
+    bar = tqdm(total=config.steps, initial=run.step, desc="vlm stage", disable=not progress)
+    while run.step < config.steps:
+        began = time.perf_counter()
+        loss = run.train_step()
+        if not math.isfinite(loss):
+            stop_reason = "nan_loss"
+            break
+        step_times.append(time.perf_counter() - began)
+        bar.update(1)
+        out_of_time = deadline is not None and time.perf_counter() > deadline
+        if run.step % config.eval_every == 0 or run.step == config.steps or out_of_time:
+            report = run.evaluate_and_save(loss)
+            bar.set_postfix(loss=f"{loss:.3f}", where_mm=f"{report['where_mm_mean']:.1f}")
+            log.info("step %d: %s", run.step, {k: v for k, v in report.items() if k != "where_mm_by_colour"})
+        if out_of_time:
+            stop_reason = "time_budget"
+            break
+    bar.close()
+    return VLMStageResult(config.output_dir, run.step, run.best[1], run.best[0], run.history, stop_reason,
+                          time.perf_counter() - start, 1000 * statistics.median(step_times) if step_times else math.nan)
+
+
+# ── Command line ────────────────────────────────────────────────────────────────────────────
+
+
+def _main(argv: list[str]) -> int:
+    parser = cli.parser("Train the course VLA's vision-language stage on labelled simulator renders.",
+                        prog="python -m course_lib.vla.vlm")
+    parser.add_argument("--output-dir", type=Path, required=True)
+    parser.add_argument("--vision-tower", choices=["resnet", "vit"], default="resnet")
+    parser.add_argument("--tiny", action="store_true", help="the tiny test architecture")
+    parser.add_argument("--render-cache", type=Path)
+    positive = cli.at_least(1)
+    for name, kind in (("steps", positive), ("batch-size", positive), ("lr", float), ("eval-every", positive),
+                       ("eval-scenes", positive), ("scene-passes", positive), ("max-minutes", float),
+                       ("seed", int), ("threads", positive)):
+        parser.add_argument(f"--{name}", type=kind)
+    args = vars(parser.parse_args(argv))
+    del args["traceback"]
+    tower, tiny = args.pop("vision_tower"), args.pop("tiny")
+    model = BaseModelConfig.tiny(tower) if tiny else BaseModelConfig(vision_tower=tower)
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
+    logging.getLogger("course_lib").setLevel(logging.INFO)
+    result = train_vlm(VLMStageConfig(model=model, **{k: v for k, v in args.items() if v is not None}))
+    print(result)
+    print(f"vlm_where_mm={result.best_where_mm:.2f}")
+    return 0 if result.stop_reason != "nan_loss" else 1
+
+
+def main(argv: list[str] | None = None) -> int:
+    return cli.run(_main, argv)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

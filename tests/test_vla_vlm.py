@@ -1,0 +1,197 @@
+"""The VLM stage (labelled renders, scene questions, its training run), the OFT head, and the new base layout."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from course_lib.vla import renders as vla_renders
+from course_lib.vla.base import (COURSE_FILE, BaseModelConfig, build_base_model, build_processor, instruction_corpus,
+                                 load_base, train_text_tokenizer)
+from course_lib.vla.policy import VLAPolicy
+from course_lib.vla.prompt import IGNORE_INDEX
+from course_lib.vla.questions import NO, YES, scene_question, scene_question_batch
+from course_lib.vla.renders import Renders, load_shard, render_scenes
+from course_lib.vla.train import VLATrainConfig, keep_frozen_norms_still, train_vla
+from course_lib.vla.vlm import VLMStageConfig, load_vlm, train_vlm
+
+TINY = BaseModelConfig.tiny()
+
+
+@pytest.fixture(scope="module")
+def scenes() -> Renders:
+    return render_scenes(vla_renders.FRESH_SEED, 24)
+
+
+@pytest.fixture(scope="module")
+def processor():
+    return build_processor(TINY, train_text_tokenizer(instruction_corpus()))
+
+
+@pytest.fixture
+def small_shards(monkeypatch):
+    monkeypatch.setattr(vla_renders, "SHARD_SIZE", 16)
+
+
+# ── Renders ─────────────────────────────────────────────────────────────────────────────────
+
+
+def test_a_seed_always_renders_the_same_scene_and_its_labels(scenes):
+    again = render_scenes(vla_renders.FRESH_SEED + 3, 2)
+    np.testing.assert_array_equal(again.images, scenes.images[3:5])
+    np.testing.assert_array_equal(again.cube_xy, scenes.cube_xy[3:5])
+    assert not np.array_equal(scenes.images[0], scenes.images[1])
+
+
+def test_every_scene_has_one_to_three_cubes_and_exact_labels(scenes):
+    present = np.isfinite(scenes.cube_xy[..., 0])
+    assert ((present.sum(axis=1) >= 1) & (present.sum(axis=1) <= 3)).all()
+    assert not (scenes.in_bin & ~present).any()  # only a cube in the scene can be in the bin
+    assert scenes.images.shape == (24, 96, 128, 3) and scenes.images.dtype == np.uint8
+    assert (scenes.gripper_xyz[:, 2] > 0.0).all()  # the jaws stay above the table
+    assert 0 < scenes.gripper_open.sum() < len(scenes)
+    assert present[:, 2].any()  # green appears in the renders although no demonstration picks it
+
+
+def test_a_shard_is_rendered_once_then_read_from_its_cache(small_shards, tmp_path, monkeypatch):
+    first = load_shard(tmp_path, 2)
+    assert len(first) == 16 and len(list(tmp_path.glob("*.npz"))) == 1
+    monkeypatch.setattr(vla_renders, "render_scenes", lambda *a, **k: pytest.fail("rendered again"))
+    np.testing.assert_array_equal(load_shard(tmp_path, 2).images, first.images)
+
+
+def test_training_shards_never_reach_the_fresh_scenes():
+    assert vla_renders.TRAIN_SEED >= vla_renders.FRESH_SEED + vla_renders.MAX_FRESH_SCENES  # shards count upwards
+    assert VLMStageConfig(output_dir=Path("unused")).shard_for_step(0) == 0
+    with pytest.raises(ValueError, match="1 to"):
+        vla_renders.fresh_scenes(vla_renders.MAX_FRESH_SCENES + 1)
+
+
+# ── Questions ───────────────────────────────────────────────────────────────────────────────
+
+
+def test_each_question_is_answered_from_the_scene(scenes, processor):
+    rng = np.random.default_rng(0)
+    tokenizer = processor.tokenizer
+    yes, no = (tokenizer(word, add_special_tokens=False).input_ids for word in (YES, NO))
+    for index in range(len(scenes)):
+        _, opened = scene_question(processor, scenes, index, "open", rng)
+        assert opened[:-1] == (yes if scenes.gripper_open[index] else no)
+        _, colours = scene_question(processor, scenes, index, "colours", rng)
+        words = tokenizer.decode(colours[:-1]).split()
+        assert words == [c for c, on in zip(("red", "blue", "green", "yellow", "purple"), scenes.on_table[index]) if on]
+        _, where = scene_question(processor, scenes, index, "where", rng)
+        assert len(where) == 3 and where[-1] == tokenizer.eos_token_id
+
+
+def test_a_question_batch_learns_only_the_answers(scenes, processor):
+    from course_lib.vla.vlm import model_images
+
+    images = model_images(processor, scenes.images[:4])
+    batch = scene_question_batch(processor, images, scenes, np.arange(4), np.random.default_rng(0),
+                                 kinds=["where", "open", "gripper", "in_bin"])
+    learned = (batch["labels"] != IGNORE_INDEX).sum(dim=1).tolist()
+    assert learned == [3, 2, 3, 2]  # two number tokens or one word, then </s>
+
+
+# ── The VLM stage run ───────────────────────────────────────────────────────────────────────
+
+
+def vlm_config(output_dir: Path, **overrides) -> VLMStageConfig:
+    settings = dict(model=TINY, steps=6, batch_size=4, eval_every=3, eval_scenes=6, warmup_steps=1,
+                    render_cache=output_dir.parent / "renders")
+    return VLMStageConfig(output_dir=output_dir, **{**settings, **overrides})
+
+
+def test_the_vlm_stage_trains_measures_unseen_scenes_and_resumes(small_shards, tmp_path):
+    first = train_vlm(vlm_config(tmp_path / "vlm", max_minutes=1e-9), progress=False)  # stops after one step
+    assert first.stop_reason == "time_budget" and first.step == 1 and (first.best_dir / "model.safetensors").is_file()
+    report = first.history[-1]
+    assert report["scenes"] == 6 and set(report["where_mm_by_colour"]) == {"red", "blue", "green", "yellow", "purple"}
+    assert 0 <= report["open_accuracy"] <= 1
+    resumed = train_vlm(vlm_config(tmp_path / "vlm"), progress=False)
+    assert resumed.step == 6 and [h["step"] for h in resumed.history] == [1, 3, 6]
+    with pytest.raises(ValueError, match="other settings"):
+        train_vlm(vlm_config(tmp_path / "vlm", steps=6, lr=0.5), progress=False)
+
+
+def test_pretraining_starts_from_the_vlm_stage_weights(small_shards, good_root, tmp_path):
+    vlm = train_vlm(vlm_config(tmp_path / "vlm", steps=3), progress=False)
+    vlm_model, _ = load_vlm(vlm.best_dir)
+    config = VLATrainConfig(output_dir=tmp_path / "pretrain", regime="pretrain", dataset_roots=[good_root],
+                            init_dir=vlm.best_dir, steps=1, batch_size=4, eval_every=1, warmup_steps=1,
+                            lr=1e-9, max_val_frames=8, cache_dir=tmp_path / "frames")
+    result = train_vla(config, progress=False)
+    model = load_base(result.best_dir)[0]
+    name = "model.vision_tower.timm_model.conv1.weight"
+    torch.testing.assert_close(dict(model.named_parameters())[name], dict(vlm_model.named_parameters())[name],
+                               atol=1e-6, rtol=0)
+    with pytest.raises(ValueError, match="init_dir"):
+        VLATrainConfig(output_dir=tmp_path / "x", regime="lora", dataset_roots=[good_root], base_dir=tmp_path,
+                       init_dir=vlm.best_dir)
+
+
+def test_a_base_of_the_old_layout_names_the_rebuild_command(tmp_path):
+    tokenizer = train_text_tokenizer(instruction_corpus())
+    model = build_base_model(TINY, tokenizer)
+    model.save_pretrained(tmp_path)
+    build_processor(TINY, tokenizer).save_pretrained(tmp_path)
+    (tmp_path / COURSE_FILE).write_text(json.dumps({"config": TINY.to_dict(), "metadata": {}}))
+    with pytest.raises(ValueError, match="older course version.*--only record vlm pretrain"):
+        load_base(tmp_path)
+
+
+def test_a_frozen_resnet_keeps_its_batch_norm_statistics():
+    model = build_base_model(TINY, train_text_tokenizer(instruction_corpus()))
+    for parameter in model.model.vision_tower.parameters():
+        parameter.requires_grad_(False)
+    norm = model.model.vision_tower.timm_model.bn1
+    before = norm.running_mean.clone()
+    model.train()
+    keep_frozen_norms_still(model)
+    model.model.vision_tower(torch.randn(4, 3, TINY.image_size, TINY.image_size) * 3 + 1)
+    torch.testing.assert_close(norm.running_mean, before)
+
+
+# ── The OFT head ────────────────────────────────────────────────────────────────────────────
+
+
+def test_an_oft_run_and_its_lora_fine_tune_act_in_one_pass(good_root, tmp_path):
+    settings = dict(dataset_roots=[good_root], head="oft", model=TINY, steps=4, batch_size=4, eval_every=2,
+                    warmup_steps=1, lr=3e-3, max_val_frames=8, cache_dir=tmp_path / "frames")
+    base = train_vla(VLATrainConfig(output_dir=tmp_path / "oft", regime="pretrain", **settings), progress=False)
+    assert (base.best_dir / "oft_head.safetensors").is_file() and np.isfinite(base.best_val_loss)
+    lora = train_vla(VLATrainConfig(output_dir=tmp_path / "oft_lora", regime="lora", base_dir=base.best_dir,
+                                    **settings), progress=False)
+    policy = VLAPolicy.from_folder(lora.output_dir)
+    assert policy.head is not None
+    policy.reset(2)
+    observations = {"front": np.zeros((2, 96, 128, 3), np.uint8), "state": np.zeros((2, 6), np.float32)}
+    actions = policy.act(observations, ["pick the red cube and place it in the bin"] * 2)
+    assert actions.shape == (2, 6) and np.isfinite(actions).all()
+    assert policy.generation_calls == 1 and len(policy.queues[0]) == policy.chunk_size - 1
+
+
+# ── Proprioception ──────────────────────────────────────────────────────────────────────────
+
+
+def test_state_dropout_hides_the_reading_behind_the_pad_token(processor):
+    from course_lib.vla.action_tokenizer import ActionTokenizer
+    from course_lib.vla.prompt import build_batch
+
+    tok = ActionTokenizer(low=np.full(6, -90.0), high=np.full(6, 90.0), vocab_size=len(processor.tokenizer))
+    images = np.zeros((2, TINY.image_size, TINY.image_size, 3), np.uint8)
+    states = np.full((2, 6), 10.0)
+    batch = build_batch(processor, tok, tok, images, ["pick the red cube and place it in the bin"] * 2, states,
+                        hide_state=np.array([True, False]))
+    first, last = tok.token_range
+    is_state = lambda row: ((row >= first) & (row <= last)).sum().item()  # noqa: E731
+    assert is_state(batch["input_ids"][0]) == 0 and is_state(batch["input_ids"][1]) == 6
+    pad = processor.tokenizer.pad_token_id
+    assert (batch["input_ids"][0] == pad).sum() - (batch["attention_mask"][0] == 0).sum() == 6
+    with pytest.raises(ValueError, match="state_dropout"):
+        VLATrainConfig(output_dir=Path("x"), regime="pretrain", dataset_roots=[Path("x")], state_dropout=1.5)
