@@ -15,6 +15,7 @@ dependencies:
       - torchvision==0.26.0
       - transformers==5.5.4
       - peft==0.22.0
+      - timm==1.0.31
       - accelerate==1.16.0
       - bitsandbytes==0.50.2
       - mujoco==4.0.1
