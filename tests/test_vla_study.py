@@ -53,7 +53,7 @@ def test_results_table_and_readme_show_the_measured_numbers(course):
     table = results_table(results)
     assert "| lora_n25 | 7/10 | 40–89 % | 1 |" in table
     readme = base_readme(course, results)
-    assert table in readme and "python -m course_lib.vla.study --only record pretrain" in readme
+    assert table in readme and "python -m course_lib.vla.study --only record vlm pretrain" in readme
 
 
 def _tokenizer() -> ActionTokenizer:
@@ -155,7 +155,8 @@ def test_bench_vla_prints_every_name_the_issue_asks_for(capsys):
     names = {line.split("=")[0] for line in capsys.readouterr().out.splitlines() if "=" in line}
     assert {"lora_step_ms", "generate_hz_peft", "generate_hz_merged", "fp32_footprint_mb", "bnb8_footprint_mb",
             "bnb4_footprint_mb", "trainable_params", "total_params",
-            "smolvla_step_ms", "smolvla_lora_step_ms", "smolvla_actions_per_s"} <= names
+            "smolvla_step_ms", "smolvla_lora_step_ms", "smolvla_actions_per_s", "token_actions_per_s",
+            "oft_actions_per_s"} <= names
 
 
 def test_a_study_result_counts_its_failures_by_mode():
@@ -170,3 +171,14 @@ def test_a_study_result_counts_its_failures_by_mode():
     assert summary["successes"] == 1 and summary["wrong_cube"] == 1
     assert summary["failures"]["never_reached"] == 2 and summary["failures"]["wrong_cube"] == 1
     assert sum(summary["failures"].values()) == 3
+
+
+def test_an_evaluation_keeps_every_episode_it_summarises(tmp_path):
+    from course_lib.evaluate.suites import ExpertPolicy
+    from course_lib.vla.study import evaluate_policy
+
+    scenes = held_out_scenes(2)
+    summary = evaluate_policy(ExpertPolicy(scenes), scenes, progress=False, episodes_file=tmp_path / "expert.json")
+    episodes = json.loads((tmp_path / "expert.json").read_text())
+    assert [e["scene"]["seed"] for e in episodes] == [s.seed for s in scenes]
+    assert sum(e["success"] for e in episodes) == summary["successes"] == 2

@@ -11,7 +11,7 @@ import torch
 
 from course_lib.vla import renders as vla_renders
 from course_lib.vla.base import (COURSE_FILE, BaseModelConfig, build_base_model, build_processor, instruction_corpus,
-                                 load_base, train_text_tokenizer)
+                                 load_base, load_model_config, train_text_tokenizer)
 from course_lib.vla.policy import VLAPolicy
 from course_lib.vla.prompt import IGNORE_INDEX
 from course_lib.vla.questions import NO, YES, scene_question, scene_question_batch
@@ -135,13 +135,17 @@ def test_pretraining_starts_from_the_vlm_stage_weights(small_shards, good_root, 
                        init_dir=vlm.best_dir)
 
 
-def test_a_base_of_the_old_layout_names_the_rebuild_command(tmp_path):
+def test_a_first_layout_base_is_read_as_the_vit_it_is_and_an_unknown_layout_is_refused(tmp_path):
+    vit = BaseModelConfig.tiny("vit")
     tokenizer = train_text_tokenizer(instruction_corpus())
-    model = build_base_model(TINY, tokenizer)
-    model.save_pretrained(tmp_path)
-    build_processor(TINY, tokenizer).save_pretrained(tmp_path)
-    (tmp_path / COURSE_FILE).write_text(json.dumps({"config": TINY.to_dict(), "metadata": {}}))
-    with pytest.raises(ValueError, match="older course version.*--only record vlm pretrain"):
+    build_base_model(vit, tokenizer).save_pretrained(tmp_path)
+    build_processor(vit, tokenizer).save_pretrained(tmp_path)
+    old = vit.to_dict()
+    del old["vision_tower"], old["resnet_channels"]
+    (tmp_path / COURSE_FILE).write_text(json.dumps({"config": old, "metadata": {}}))  # no layout_version: layout 1
+    assert load_model_config(tmp_path).vision_tower == "vit"
+    (tmp_path / COURSE_FILE).write_text(json.dumps({"layout_version": 99, "config": old, "metadata": {}}))
+    with pytest.raises(ValueError, match="layout 99.*--only record vlm pretrain"):
         load_base(tmp_path)
 
 

@@ -5,6 +5,8 @@ prints ``name=value`` lines: ``trainable_params``, ``total_params`` (LoRA on the
 attention), ``lora_step_ms`` (median of a LoRA training step: batch building, forward, backward,
 optimizer), ``generate_hz_peft`` and ``generate_hz_merged`` (action chunks decoded per second at
 batch 1, with the adapter applied on the fly and merged into the weights), ``actions_per_s_merged``,
+``token_actions_per_s`` and ``oft_actions_per_s`` (actions per second at batch 1 on the same merged base:
+token by token, and in one pass through an OpenVLA-OFT head, :mod:`course_lib.vla.oft`),
 and ``fp32_footprint_mb``, ``bnb8_footprint_mb``, ``bnb4_footprint_mb``.
 
 Then LeRobot's SmolVLA at the course's workshop size (``course_lib.config.TINY_SMOLVLA``, random weights):
@@ -90,14 +92,18 @@ def lora_step_ms(model, processor, state_tok, action_tok, image_size: int, args)
     return 1000 * statistics.median(times[3:])  # the first steps warm up allocators and caches
 
 
-def generate_hz(model, processor, state_tok, action_tok, image_size: int, args) -> float:
-    from course_lib.vla.inference import generate_actions
+def generate_hz(model, processor, state_tok, action_tok, image_size: int, args, head=None) -> float:
+    """Chunks per second at batch 1: token decoding, or one pass through ``head`` (OFT) when given."""
+    from functools import partial
 
+    from course_lib.vla.inference import generate_actions, generate_oft_actions
+
+    generate = partial(generate_actions, model) if head is None else partial(generate_oft_actions, model, head)
     images, tasks, states, _ = _inputs(action_tok, image_size, 1, args.chunk_size)
-    generate_actions(model, processor, state_tok, action_tok, images, tasks, states, args.chunk_size)
+    generate(processor, state_tok, action_tok, images, tasks, states, args.chunk_size)
     start = time.perf_counter()
     for _ in range(args.generations):
-        generate_actions(model, processor, state_tok, action_tok, images, tasks, states, args.chunk_size)
+        generate(processor, state_tok, action_tok, images, tasks, states, args.chunk_size)
     return args.generations / (time.perf_counter() - start)
 
 
@@ -210,6 +216,11 @@ def main(argv: list[str] | None = None) -> int:
         merged_hz = generate_hz(merged, processor, state_tok, action_tok, image_size, args)
         print(f"generate_hz_merged={merged_hz:.2f}")
         print(f"actions_per_s_merged={merged_hz * args.chunk_size:.1f}")
+        print(f"token_actions_per_s={merged_hz * args.chunk_size:.1f}")
+        from course_lib.vla.oft import new_head
+
+        oft_hz = generate_hz(merged, processor, state_tok, action_tok, image_size, args, head=new_head(merged))
+        print(f"oft_actions_per_s={oft_hz * args.chunk_size:.1f}")
         for precision, megabytes in memory_table(folder).items():
             print(f"{precision}_footprint_mb={megabytes:.2f}")
     smolvla_report(args)

@@ -7,10 +7,10 @@ two-layer projector and a Llama language model. Because it is a standard transfo
 
 Two vision towers, chosen by :attr:`BaseModelConfig.vision_tower`:
 
-* ``"resnet"`` (the default): a narrow timm ResNet-18 wired by transformers' ``FastVlmForConditionalGeneration``
-  (its tower is any timm model). Each cell of the last feature map is one image token: a 96-pixel image gives
-  a 3 x 3 grid. Convolutions share weights across the image, so a cube learnt in one place is recognised in
-  every other -- what a tower trained from scratch on a CPU needs (see notebook 04b for the measurement).
+* ``"resnet"`` (the default): a narrow ResNet-18 (timm's, with pixel coordinates in and a position code out:
+  :mod:`course_lib.vla.towers`) wired by transformers' ``FastVlmForConditionalGeneration`` (its tower is any
+  timm model). Each cell of the last feature map is one image token: a 96-pixel image gives a 3 x 3 grid.
+  Convolutions share weights across the image, so a cube learnt in one place is recognised in every other.
 * ``"vit"``: a SigLIP vision transformer wired by ``LlavaForConditionalGeneration`` (one token per patch), the
   shape of OpenVLA's and SmolVLM's towers. Trained from scratch on a few hundred scenes it memorised them.
 
@@ -45,6 +45,7 @@ from transformers import (
 
 from transformers.utils import logging as transformers_logging
 
+from course_lib.vla import towers
 from course_lib.vla.action_tokenizer import ActionTokenizer, load_tokenizers, save_tokenizers
 
 # A few-MB model loads from local disk in milliseconds; transformers' "Loading weights" bar would print
@@ -60,7 +61,7 @@ LM_HEAD_STD = 0.1  # with std 0.02 a tiny frozen head gives near-uniform logits 
 REBUILD_HINT = ("rebuild it with `python -m course_lib.vla.study --only record vlm pretrain` (or ensure_base(config, "
                 "rebuild=True) in notebook 04b)")
 LAYOUT_VERSION = 2
-"""Bumped when a saved base changes meaning: 2 = a choice of vision tower and the VLM stage's questions."""
+"""Bumped when a saved base changes meaning: 2 = a choice of vision tower (1: always the SigLIP ViT)."""
 VISION_TOWERS = ("resnet", "vit")
 RESNET_STRIDE = 32
 """A ResNet halves the image five times: one token per 32 x 32 pixels."""
@@ -206,8 +207,8 @@ def build_base_model(config: BaseModelConfig, tokenizer: PreTrainedTokenizerFast
 
 
 def resnet_tower_config(config: BaseModelConfig) -> TimmWrapperConfig:
-    """timm's ``resnet18`` with the stage widths of ``config``; its last feature map is the image tokens."""
-    return TimmWrapperConfig(architecture="resnet18", model_args={"channels": list(config.resnet_channels)},
+    """The course's coordinate ResNet-18 with the stage widths of ``config``; its last feature map is the image tokens."""
+    return TimmWrapperConfig(architecture=towers.ARCHITECTURE, model_args={"channels": list(config.resnet_channels)},
                              hidden_size=config.resnet_channels[-1], do_pooling=False, num_labels=0)
 
 
@@ -274,14 +275,18 @@ def _require_files(folder: Path) -> None:
 
 
 def load_model_config(folder: str | Path) -> BaseModelConfig:
-    """The :class:`BaseModelConfig` saved in ``course_vla.json``; an older layout is refused, naming the rebuild."""
+    """The :class:`BaseModelConfig` saved in ``course_vla.json``; a layout this version cannot read is refused,
+    naming the rebuild command. Layout 1 (before the ResNet tower) is read as the ViT base it is."""
     path = Path(folder) / COURSE_FILE
     if not path.exists():
         raise FileNotFoundError(f"{path} not found; {REBUILD_HINT}.")
     saved = json.loads(path.read_text())
-    if saved.get("layout_version", 1) != LAYOUT_VERSION:
-        raise ValueError(f"{Path(folder)} holds a base of layout {saved.get('layout_version', 1)} from an older course "
-                         f"version (this one reads layout {LAYOUT_VERSION}); {REBUILD_HINT}.")
+    layout = saved.get("layout_version", 1)
+    if layout == 1:  # before the choice of tower, every base had the SigLIP ViT
+        return BaseModelConfig.from_dict({**saved["config"], "vision_tower": "vit"})
+    if layout != LAYOUT_VERSION:
+        raise ValueError(f"{Path(folder)} holds a base of layout {layout}, which this course version cannot read "
+                         f"(it reads layouts 1 and {LAYOUT_VERSION}); {REBUILD_HINT}.")
     return BaseModelConfig.from_dict(saved["config"])
 
 

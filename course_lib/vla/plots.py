@@ -92,3 +92,36 @@ def plot_vla_losses(results: dict[str, VLATrainResult]):
     axes.legend()
     figure.tight_layout()
     return figure
+
+
+def plot_renders(renders, answers_xy: np.ndarray | None = None, n: int = 8):
+    """The VLM stage's scenes with what the simulator knows of them: each cube's true position written as
+    ``colour (x, y)`` below its image; with ``answers_xy`` (n, 5, 2, as returned per colour), the model's
+    answer beside it and the error in millimetres."""
+    import matplotlib.pyplot as plt
+
+    from course_lib.vla.base import COLOURS
+
+    n = min(n, len(renders))
+    columns = min(n, 4)
+    rows = -(-n // columns)
+    figure, axes = plt.subplots(rows, columns, figsize=(3.2 * columns, 3.0 * rows), squeeze=False)
+    for index, axis in enumerate(axes.flat):
+        axis.axis("off")
+        if index >= n:
+            continue
+        axis.imshow(renders.images[index])
+        lines = []
+        for colour_index in np.flatnonzero(np.isfinite(renders.cube_xy[index, :, 0])):
+            truth = renders.cube_xy[index, colour_index]
+            line = f"{COLOURS[colour_index]} ({truth[0]:+.2f}, {truth[1]:+.2f})"
+            if renders.in_bin[index, colour_index]:
+                line += " in bin"
+            if answers_xy is not None:
+                guess = answers_xy[index, colour_index]
+                line += f" → {1000 * np.linalg.norm(guess - truth):.0f} mm off"
+            lines.append(line)
+        lines.append("gripper " + ("open" if renders.gripper_open[index] else "shut"))
+        axis.set_title("\n".join(lines), fontsize=7)
+    figure.tight_layout()
+    return figure

@@ -55,7 +55,7 @@ STUDY_SIZES = {
                         act_steps=4, eval_episodes=2, notebook_episodes=2, model=BaseModelConfig.tiny(), eval_every=2),
     # Measured on a 2-core CPU, one thread per run: pretraining with its questions ≈ 1.5–1.9 steps/s; the
     # shipped base stopped early at step 3000 (best at 2000) after 33 min. LoRA and scratch runs ≈ 2–3.5 steps/s.
-    "workshop": StudySizes(pretrain_episodes=600, demos=(10, 25, 50), vlm_steps=6000, pretrain_steps=5000, lora_steps=1000,
+    "workshop": StudySizes(pretrain_episodes=600, demos=(10, 25, 50), vlm_steps=6000, pretrain_steps=3000, lora_steps=1000,
                            scratch_steps=1500, act_steps=1500, eval_episodes=100,
                            notebook_episodes=20),
     "full": StudySizes(pretrain_episodes=1000, demos=(10, 25, 50), vlm_steps=30_000, pretrain_steps=30_000, lora_steps=3000,
@@ -133,6 +133,11 @@ def ship_base(course: CourseConfig) -> Path:
     saved = load_results(results_path(course))
     results = {name: saved[name] for name in conditions(course) if name in saved}  # the study's order
     (SHIPPED_BASE / "results.json").write_text(json.dumps(results, indent=2))
+    if episodes_dir(course).is_dir():
+        shutil.copytree(episodes_dir(course), SHIPPED_BASE / "episodes")
+    vlm_progress = run_dir(course, "vlm") / "vlm_progress.json"
+    if vlm_progress.is_file():
+        shutil.copy(vlm_progress, SHIPPED_BASE / "vlm_progress.json")
     (SHIPPED_BASE / "README.md").write_text(base_readme(course, results))
     return SHIPPED_BASE
 
@@ -146,17 +151,27 @@ def results_table(results: dict) -> str:
 
 def base_readme(course: CourseConfig, results: dict) -> str:
     sizes = STUDY_SIZES[course.scale]
+    model = sizes.model
     return f"""# The course's pretrained VLA base
 
-A small LLaVA-style model (SigLIP-style vision tower, Llama-style language model, {sizes.model.image_size}-pixel
-images) pretrained by `course_lib.vla.study` on {sizes.pretrain_episodes} simulated expert demonstrations of every
-task except the held-out `{HELD_OUT_COLOR}` cube ({", ".join(PRETRAIN_COLORS)}), {sizes.pretrain_steps} steps, seed
-{course.seed}. Weights are safetensors; `action_tokenizer.json` / `state_tokenizer.json` hold the bin statistics.
+A small vision-language-action model: a {model.vision_tower} vision tower ({model.image_size}-pixel images), a
+projector and a Llama-style language model, built from transformers' own classes
+(`FastVlmForConditionalGeneration` with a timm tower; `course_lib.vla.base`). Made in two stages, as real VLAs are:
 
-Rebuild it (about 40 min on a 2-core CPU: 4 to record, 33 to train; the run is seeded, but another
-machine or torch build may give slightly different weights):
+1. **VLM stage** (`course_lib.vla.vlm`, {sizes.vlm_steps} steps): questions about random simulator renders --
+   where is the <colour> cube, which cubes are on the table, where is the gripper, is it open, is the <colour>
+   cube in the bin -- on all five colours, with no action in sight.
+2. **Robot pretraining** (`course_lib.vla.train --regime pretrain --init-dir <vlm>`, {sizes.pretrain_steps} steps):
+   {sizes.pretrain_episodes} simulated expert demonstrations of every task except the held-out `{HELD_OUT_COLOR}`
+   cube ({", ".join(PRETRAIN_COLORS)}), each with one other cube on the table.
 
-    COURSE_SCALE={course.scale} COURSE_SEED={course.seed} python -m course_lib.vla.study --only record pretrain
+Seed {course.seed}. Weights are safetensors; `action_tokenizer.json` / `state_tokenizer.json` hold the bin
+statistics; `vision.json` holds what the model sees on scenes no training shard holds.
+
+Rebuild it (a killed step resumes where it stopped; the run is seeded, but another machine or torch build may
+give slightly different weights):
+
+    COURSE_SCALE={course.scale} COURSE_SEED={course.seed} python -m course_lib.vla.study --only record vlm pretrain
     COURSE_SCALE={course.scale} python -m course_lib.vla.study --ship
 
 Measured success over seeded episodes (`python -m course_lib.vla.study --only evaluate`, 95 % Wilson intervals):
@@ -229,9 +244,13 @@ def outcome_summary(outcomes: list[EpisodeOutcome], wall_s: float) -> dict:
             "failures": count_failures([o.failure_mode for o in outcomes])}
 
 
-def evaluate_policy(policy, scenes: list[Scene], progress: bool = True) -> dict:
+def evaluate_policy(policy, scenes: list[Scene], progress: bool = True, episodes_file: Path | None = None) -> dict:
+    """Roll ``policy`` out on ``scenes``; the summary, and (with ``episodes_file``) every episode's outcome as JSON."""
     start = time.perf_counter()
     outcomes = run_episodes(policy, scenes, progress=progress)
+    if episodes_file is not None:
+        episodes_file.parent.mkdir(parents=True, exist_ok=True)
+        episodes_file.write_text(json.dumps([asdict(outcome) for outcome in outcomes], indent=1, default=str))
     return outcome_summary(outcomes, time.perf_counter() - start)
 
 
@@ -280,12 +299,18 @@ def evaluate_all(course: CourseConfig, names: list[str] | None = None, progress:
     for name, (folder, kind, scenes) in table.items():
         if (names and name not in names) or name in load_results(path):
             continue
-        outcome = evaluate_policy(load_batch_policy(folder, kind), scenes, progress)
+        outcome = evaluate_policy(load_batch_policy(folder, kind), scenes, progress,
+                                  episodes_file=episodes_dir(course) / f"{name}.json")
         results = {**load_results(path), name: outcome}  # re-read: another evaluation may have added some
         path.parent.mkdir(parents=True, exist_ok=True)
         path.write_text(json.dumps(results, indent=2))
         print(name, outcome, flush=True)
     return load_results(path)
+
+
+def episodes_dir(course: CourseConfig) -> Path:
+    """Where each evaluated condition's per-episode outcomes are kept (seed, colour, success, failure mode...)."""
+    return course.workspace / "results" / f"vla_study_{course.scale}_episodes"
 
 
 def load_results(path: Path) -> dict:

@@ -234,16 +234,20 @@ def random_shift(images: np.ndarray, rng: np.random.Generator, max_shift: int = 
     return np.stack([padded[i, dy:dy + height, dx:dx + width] for i, (dy, dx) in enumerate(offsets)])
 
 
-def make_batch(run: Run, indices: np.ndarray, augment: bool) -> dict[str, torch.Tensor]:
-    """Prompts for these frames; with the token head also their action tokens as labels (OFT needs none)."""
+def make_batch(run: Run, indices: np.ndarray, training: bool) -> dict[str, torch.Tensor]:
+    """Prompts for these frames; with the token head also their action tokens as labels (OFT needs none).
+
+    Training batches get the random shifts (``augment``) and the state dropout; validation batches show the
+    state exactly as the policy will (never, for a run with ``state_dropout=1``).
+    """
     from course_lib.vla.prompt import build_batch
 
     images = run.frames.images[indices]
-    if augment:
+    if training and run.config.augment:
         images = random_shift(images, run.rng)
     actions = None if run.head is not None else run.chunks[indices]
-    dropout = run.config.state_dropout if augment else float(run.config.state_dropout >= 1)
-    hide = run.rng.random(len(indices)) < dropout
+    dropout = run.config.state_dropout if training else float(run.config.state_dropout >= 1)
+    hide = np.full(len(indices), dropout >= 1) if dropout in (0, 1) else run.rng.random(len(indices)) < dropout
     return build_batch(run.processor, run.state_tok, run.action_tok, images, run.frames.instructions(indices),
                        run.frames.states[indices], actions, run.model_config.max_text_tokens, hide)
 
@@ -405,7 +409,7 @@ class Run:
         self.model.train()
         keep_frozen_norms_still(self.model)
         indices = self.rng.choice(self.train_idx, size=self.config.batch_size)
-        batch = make_batch(self, indices, self.config.augment)
+        batch = make_batch(self, indices, training=True)
         for group in self.optimizer.param_groups:
             group["lr"] = learning_rate(self.step, self.config)
         if self.head is not None:
@@ -440,7 +444,7 @@ class Run:
         with torch.no_grad():
             for start in range(0, len(self.val_idx), self.config.batch_size):
                 indices = self.val_idx[start:start + self.config.batch_size]
-                batch = make_batch(self, indices, augment=False)
+                batch = make_batch(self, indices, training=False)
                 logits = self.model(**batch).logits[:, :-1].float()
                 labels = batch["labels"][:, 1:]
                 scored = labels != IGNORE_INDEX
@@ -458,7 +462,7 @@ class Run:
         losses, errors = [], []
         for start in range(0, len(self.val_idx), self.config.batch_size):
             indices = self.val_idx[start:start + self.config.batch_size]
-            chunks = generate_chunk(self.model, self.head, make_batch(self, indices, augment=False),
+            chunks = generate_chunk(self.model, self.head, make_batch(self, indices, training=False),
                                     self.config.chunk_size, self.processor.tokenizer.pad_token_id, self.action_tok)
             target = self.chunks[indices]
             losses.append(np.abs(normalise(self.action_tok, chunks) - normalise(self.action_tok, target)).mean(axis=(1, 2)))

@@ -50,6 +50,8 @@ class VLMStageConfig:
     warmup_steps: int = 200
     final_lr_fraction: float = 0.05
     grad_clip_norm: float = 1.0
+    number_l1_weight: float = 5.0
+    """Weight of :func:`course_lib.vla.losses.expected_bin_l1` beside the cross-entropy on number answers."""
     scene_passes: int = 4
     """Times each rendered scene is used on average (with a ±4 px shift each time): 6000 steps of 32 at 4
     passes draw 48 shards, 48,000 different scenes."""
@@ -250,7 +252,8 @@ class VLMRun:
     def train_step(self) -> float:
         import torch
 
-        from course_lib.vla.questions import scene_question_batch
+        from course_lib.vla.losses import expected_bin_l1
+        from course_lib.vla.questions import position_tokenizer, scene_question_batch
         from course_lib.vla.train import learning_rate, random_shift
 
         renders, images = self.current_shard()
@@ -259,7 +262,9 @@ class VLMRun:
         batch = scene_question_batch(self.processor, random_shift(images[indices], self.rng), renders, indices, self.rng)
         for group in self.optimizer.param_groups:
             group["lr"] = learning_rate(self.step, self.config)
-        loss = self.model(**batch).loss
+        output = self.model(**batch)
+        loss = output.loss + self.config.number_l1_weight * expected_bin_l1(
+            output.logits, batch["labels"], position_tokenizer(len(self.processor.tokenizer)).token_range)
         if not torch.isfinite(loss):
             return loss.item()
         self.optimizer.zero_grad(set_to_none=True)
