@@ -199,3 +199,40 @@ def test_state_dropout_hides_the_reading_behind_the_pad_token(processor):
     assert (batch["input_ids"][0] == pad).sum() - (batch["attention_mask"][0] == 0).sum() == 6
     with pytest.raises(ValueError, match="state_dropout"):
         VLATrainConfig(output_dir=Path("x"), regime="pretrain", dataset_roots=[Path("x")], state_dropout=1.5)
+
+
+# ── The tower and the number loss ───────────────────────────────────────────────────────────
+
+
+def test_every_image_token_of_the_tower_knows_its_cell():
+    model = build_base_model(TINY, train_text_tokenizer(instruction_corpus())).eval()
+    with torch.no_grad():
+        cells = model.model.vision_tower(torch.zeros(1, 3, TINY.image_size, TINY.image_size),
+                                         return_dict=True).last_hidden_state.flatten(2)[0].T  # (cells, channels)
+    assert len(cells) == TINY.image_tokens == 4
+    assert torch.cdist(cells, cells).fill_diagonal_(1.0).min() > 0.1  # a blank image, yet no two cells alike
+
+
+def test_the_expected_bin_term_prefers_a_near_miss_to_a_far_one():
+    from course_lib.vla.losses import expected_bin_l1
+
+    first, last = 100, 355  # 256 number tokens; bin b is token last - b
+    labels = torch.full((1, 2), -100)
+    labels[0, 1] = last - 50  # the true answer: bin 50
+
+    def loss_when_sure_of(bin_index: int) -> float:
+        logits = torch.zeros(1, 2, 400)
+        logits[0, 0, last - bin_index] = 30.0
+        return expected_bin_l1(logits, labels, (first, last)).item()
+
+    assert loss_when_sure_of(50) < 1e-3 < loss_when_sure_of(52) < loss_when_sure_of(120)
+    assert expected_bin_l1(torch.zeros(1, 2, 400), torch.full((1, 2), -100), (first, last)).item() == 0.0
+
+
+def test_the_renders_figure_writes_each_cube_and_the_model_error(scenes):
+    from course_lib.vla.plots import plot_renders
+
+    answers = np.nan_to_num(scenes.cube_xy[:4]) + 0.01
+    figure = plot_renders(scenes, answers_xy=answers, n=4)
+    titles = [axis.get_title() for axis in figure.axes if axis.get_title()]
+    assert len(titles) == 4 and all("14 mm off" in title for title in titles)
