@@ -65,6 +65,8 @@ STUDY_SIZES = {
 STEPS = ("record", "vlm", "pretrain", "finetune", "act", "evaluate")
 SHIPPED_BASE = DATA_DIR / "vla_base"
 """The base the course ships (pretrained at workshop scale by this module; see its README.md)."""
+SHIPPED_VLM = DATA_DIR / "vla_vlm"
+"""The VLM stage the course ships (trained at workshop scale by this module): where robot pretraining starts."""
 
 
 def run_dir(course: CourseConfig, name: str) -> Path:
@@ -97,14 +99,26 @@ def train_vlm_stage(course: CourseConfig, progress: bool = True):
     return train_vlm(vlm_config(course), progress)
 
 
+def vlm_checkpoint(course: CourseConfig) -> Path:
+    """Where pretraining starts: this workspace's VLM stage when it ran here, else the shipped one."""
+    trained_here = run_dir(course, "vlm") / "best"
+    if (trained_here / "config.json").is_file() or not (SHIPPED_VLM / "config.json").is_file():
+        return trained_here
+    return SHIPPED_VLM
+
+
 def pretrain(course: CourseConfig, progress: bool = True):
     """The base: the VLM stage's weights trained on every pretraining task (resumes a killed run)."""
     from course_lib.vla.train import train_vla
 
     sizes = STUDY_SIZES[course.scale]
     root = pretraining_config(course, sizes.pretrain_episodes).root
+    init = vlm_checkpoint(course)
+    if not (init / "config.json").is_file():
+        raise FileNotFoundError(f"no VLM stage at {init}: run `python -m course_lib.vla.study --only vlm` first "
+                                f"(COURSE_SCALE={course.scale}).")
     return train_vla(vla_config(course, "pretrain", [root], "vla_pretrain", sizes.pretrain_steps,
-                                sizes.pretrain_lr, init_dir=run_dir(course, "vlm") / "best"), progress)
+                                sizes.pretrain_lr, init_dir=init), progress)
 
 
 def ensure_base(course: CourseConfig, rebuild: bool = False, progress: bool = True) -> Path:
@@ -116,7 +130,8 @@ def ensure_base(course: CourseConfig, rebuild: bool = False, progress: bool = Tr
     if not rebuild and (SHIPPED_BASE / "config.json").is_file():
         return SHIPPED_BASE
     ensure_recorded(pretraining_config(course, STUDY_SIZES[course.scale].pretrain_episodes), progress)
-    train_vlm_stage(course, progress)
+    if not (SHIPPED_VLM / "config.json").is_file():
+        train_vlm_stage(course, progress)
     return pretrain(course, progress).best_dir
 
 
@@ -140,6 +155,47 @@ def ship_base(course: CourseConfig) -> Path:
         shutil.copy(vlm_progress, SHIPPED_BASE / "vlm_progress.json")
     (SHIPPED_BASE / "README.md").write_text(base_readme(course, results))
     return SHIPPED_BASE
+
+
+def ship_vlm(course: CourseConfig) -> Path:
+    """Copy the VLM stage's best checkpoint into ``data/vla_vlm`` with its measured curve and a README."""
+    import shutil
+
+    run = run_dir(course, "vlm")
+    if not (run / "best" / "config.json").is_file():
+        raise FileNotFoundError(f"no VLM stage at {run}: run `python -m course_lib.vla.study --only vlm` first "
+                                f"(COURSE_SCALE={course.scale}).")
+    shutil.rmtree(SHIPPED_VLM, ignore_errors=True)
+    shutil.copytree(run / "best", SHIPPED_VLM)
+    shutil.copy(run / "vlm_progress.json", SHIPPED_VLM / "vlm_progress.json")
+    (SHIPPED_VLM / "README.md").write_text(vlm_readme(course, json.loads((run / "vlm_progress.json").read_text())))
+    return SHIPPED_VLM
+
+
+def vlm_readme(course: CourseConfig, progress: dict) -> str:
+    rows = [f"| {h['step']} | {h['where_mm_mean']:.0f} | {h['where_mm_p90']:.0f} | "
+            f"{h['where_mm_by_colour']['green']:.0f} | {100 * h['colours_accuracy']:.0f} % | "
+            f"{100 * h['in_bin_accuracy']:.0f} % | {100 * h['open_accuracy']:.0f} % |" for h in progress["history"]]
+    sizes = STUDY_SIZES[course.scale]
+    return f"""# The VLM stage of the course's VLA
+
+The vision-language model the course's VLA base starts from (`course_lib.vla.vlm`): the base's architecture
+({sizes.model.vision_tower} tower, {sizes.model.image_size}-pixel images), trained only on questions about random
+simulator renders (`course_lib.vla.renders`: one to three cubes of all five colours, the arm anywhere, light and
+front camera varied), never on an action. Kept here: the checkpoint with the lowest localisation error on 300
+scenes no training shard holds (step {progress['best_step']} of {sizes.vlm_steps}; `vlm_progress.json` has every
+evaluation). Rebuild it (a killed run resumes; seed {course.seed}):
+
+    COURSE_SCALE={course.scale} COURSE_SEED={course.seed} python -m course_lib.vla.study --only vlm
+    COURSE_SCALE={course.scale} python -m course_lib.vla.study --ship-vlm
+
+Measured on the unseen scenes at each evaluation (mean and 90th-percentile error of "where is the <colour> cube?",
+green alone, and the share of exactly right answers to the other questions):
+
+| step | where, mean (mm) | where, p90 (mm) | green (mm) | which cubes | in the bin | gripper open |
+|---|---|---|---|---|---|---|
+{chr(10).join(rows)}
+"""
 
 
 def results_table(results: dict) -> str:
@@ -343,10 +399,14 @@ def _main(argv: list[str]) -> int:
     parser.add_argument("--only", nargs="+", choices=STEPS, default=list(STEPS), help="run only these steps")
     parser.add_argument("--conditions", nargs="+", help="evaluate only these result names")
     parser.add_argument("--ship", action="store_true", help=f"copy the pretrained base to {SHIPPED_BASE}")
+    parser.add_argument("--ship-vlm", action="store_true", help=f"copy the VLM stage to {SHIPPED_VLM}")
     args = parser.parse_args(argv)
     course = load_config()
     if args.ship:
         print(f"shipped={ship_base(course)}")
+        return 0
+    if args.ship_vlm:
+        print(f"shipped={ship_vlm(course)}")
         return 0
     if args.conditions:
         results = evaluate_all(course, args.conditions)
