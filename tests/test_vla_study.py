@@ -187,10 +187,10 @@ def test_an_evaluation_keeps_every_episode_it_summarises(tmp_path):
 def test_the_vlm_readme_tabulates_every_evaluation(course):
     from course_lib.vla.study import vlm_readme
 
-    history = [{"step": step, "where_mm_mean": mm, "where_mm_p90": 2 * mm, "colours_accuracy": 0.1,
+    history = [{"step": step, "where_mm_mean": mm, "where_mm_p90": 2 * mm, "colours_accuracy": 0.1, "average_answer_mm": 99.0,
                 "in_bin_accuracy": 0.9, "open_accuracy": 0.5,
                 "where_mm_by_colour": {c: mm for c in ("red", "blue", "green", "yellow", "purple")}}
                for step, mm in ((500, 117.6), (1000, 90.8))]
     readme = vlm_readme(course, {"history": history, "best_step": 1000})
     assert "| 500 | 118 | 235 | 118 | 10 % | 90 % | 50 % |" in readme and "step 1000 of" in readme
-    assert "python -m course_lib.vla.study --ship-vlm" in readme
+    assert "python -m course_lib.vla.study --ship-vlm" in readme and "scores 99 mm" in readme

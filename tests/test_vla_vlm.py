@@ -236,3 +236,17 @@ def test_the_renders_figure_writes_each_cube_and_the_model_error(scenes):
     figure = plot_renders(scenes, answers_xy=answers, n=4)
     titles = [axis.get_title() for axis in figure.axes if axis.get_title()]
     assert len(titles) == 4 and all("14 mm off" in title for title in titles)
+
+
+def test_a_render_puts_the_arm_and_a_cube_exactly_where_it_says():
+    from course_lib.sim import SO100Sim
+
+    sim = SO100Sim()
+    sim.reset(3, cube_color="red", cubes=("red", "blue"))
+    pose = np.array([20.0, -10.0, 30.0, 60.0, 5.0, 50.0])
+    sim.set_arm_pose(pose)
+    np.testing.assert_allclose(sim.joint_positions(), pose, atol=1e-6)
+    sim.put_in_bin("blue", (0.01, -0.01))
+    sim.advance(0.2)  # it rests on the bin's floor, it does not fall through
+    assert sim._cube_in_bin("blue") and not sim._cube_in_bin("red")
+    sim.close()

@@ -125,3 +125,20 @@ def plot_renders(renders, answers_xy: np.ndarray | None = None, n: int = 8):
         axis.set_title("\n".join(lines), fontsize=7)
     figure.tight_layout()
     return figure
+
+
+def plot_vlm_curve(history: list[dict]):
+    """The VLM stage's localisation error on unseen scenes over training, against always answering the average."""
+    import matplotlib.pyplot as plt
+
+    steps = [entry["step"] for entry in history]
+    figure, axis = plt.subplots(figsize=(6, 3.2))
+    axis.plot(steps, [entry["where_mm_mean"] for entry in history], marker="o", label="mean error")
+    axis.plot(steps, [entry["where_mm_p90"] for entry in history], marker=".", alpha=0.6, label="90th percentile")
+    if "average_answer_mm" in history[-1]:
+        axis.axhline(history[-1]["average_answer_mm"], color="grey", linestyle="--", label="always the average place")
+    axis.set(xlabel="training step", ylabel="error on unseen scenes (mm)",
+             title='"Where is the <colour> cube?" on scenes it never saw')
+    axis.legend(fontsize=8)
+    figure.tight_layout()
+    return figure

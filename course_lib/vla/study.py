@@ -165,10 +165,17 @@ def ship_vlm(course: CourseConfig) -> Path:
     if not (run / "best" / "config.json").is_file():
         raise FileNotFoundError(f"no VLM stage at {run}: run `python -m course_lib.vla.study --only vlm` first "
                                 f"(COURSE_SCALE={course.scale}).")
+    from course_lib.vla.renders import fresh_scenes
+    from course_lib.vla.vlm import average_answer_mm
+
+    progress = json.loads((run / "vlm_progress.json").read_text())
+    measured_on = fresh_scenes(vlm_config(course).eval_scenes)  # the run's own unseen scenes (same seeds)
+    for entry in progress["history"]:  # a run from before the baseline was recorded lacks it
+        entry.setdefault("average_answer_mm", average_answer_mm(measured_on))
     shutil.rmtree(SHIPPED_VLM, ignore_errors=True)
     shutil.copytree(run / "best", SHIPPED_VLM)
-    shutil.copy(run / "vlm_progress.json", SHIPPED_VLM / "vlm_progress.json")
-    (SHIPPED_VLM / "README.md").write_text(vlm_readme(course, json.loads((run / "vlm_progress.json").read_text())))
+    (SHIPPED_VLM / "vlm_progress.json").write_text(json.dumps(progress, indent=2))
+    (SHIPPED_VLM / "README.md").write_text(vlm_readme(course, progress))
     return SHIPPED_VLM
 
 
@@ -190,7 +197,8 @@ evaluation). Rebuild it (a killed run resumes; seed {course.seed}):
     COURSE_SCALE={course.scale} python -m course_lib.vla.study --ship-vlm
 
 Measured on the unseen scenes at each evaluation (mean and 90th-percentile error of "where is the <colour> cube?",
-green alone, and the share of exactly right answers to the other questions):
+green alone, and the share of exactly right answers to the other questions). Always answering the average place
+scores {progress["history"][-1].get("average_answer_mm", float("nan")):.0f} mm: a model below that line is looking.
 
 | step | where, mean (mm) | where, p90 (mm) | green (mm) | which cubes | in the bin | gripper open |
 |---|---|---|---|---|---|---|

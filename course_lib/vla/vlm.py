@@ -97,17 +97,22 @@ def model_images(processor, images: np.ndarray) -> np.ndarray:
     return resize_frames(images, processor.image_processor.size["height"])
 
 
-def localisation_errors_mm(model, processor, images: np.ndarray, renders, batch_size: int = 64) -> np.ndarray:
-    """(N, 5) error (mm) of "where is the <colour> cube?" for every cube in each scene; NaN where absent."""
+def where_answers(model, processor, images: np.ndarray, renders, batch_size: int = 64) -> np.ndarray:
+    """(N, 5, 2) the model's answer to "where is the <colour> cube?" for every cube in each scene; NaN where absent."""
     from course_lib.vla.questions import ask_where
 
-    errors = np.full(renders.cube_xy.shape[:2], np.nan)
+    answers = np.full(renders.cube_xy.shape, np.nan)
     scenes, colours = np.nonzero(np.isfinite(renders.cube_xy[..., 0]))
     for start in range(0, len(scenes), batch_size):
         rows, cols = scenes[start:start + batch_size], colours[start:start + batch_size]
-        answers = ask_where(model, processor, images[rows], [COLOURS[c] for c in cols])
-        errors[rows, cols] = 1000 * np.linalg.norm(answers - renders.cube_xy[rows, cols], axis=1)
-    return errors
+        answers[rows, cols] = ask_where(model, processor, images[rows], [COLOURS[c] for c in cols])
+    return answers
+
+
+def localisation_errors_mm(model, processor, images: np.ndarray, renders) -> np.ndarray:
+    """(N, 5) distance (mm) between each answer of :func:`where_answers` and the cube; NaN where absent."""
+    answers = where_answers(model, processor, images, renders)
+    return 1000 * np.linalg.norm(answers - renders.cube_xy, axis=-1)
 
 
 def answer_accuracy(model, processor, images: np.ndarray, renders, kind: str, batch_size: int = 64) -> float:
@@ -138,6 +143,13 @@ def _pixels(processor, images: np.ndarray):
     return pixel_values_from_frames(processor, images)
 
 
+def average_answer_mm(renders) -> float:
+    """Error (mm) of a model that always answers the average cube position: what "not looking" scores."""
+    positions = renders.cube_xy.reshape(-1, 2)
+    positions = positions[np.isfinite(positions[:, 0])]
+    return float(1000 * np.linalg.norm(positions - positions.mean(axis=0), axis=1).mean())
+
+
 def vision_report(model, processor, renders, accuracy_scenes: int = 100) -> dict:
     """What the model sees on ``renders``: localisation error per colour (mean, p90) and answer accuracies."""
     images = model_images(processor, renders.images)
@@ -145,7 +157,7 @@ def vision_report(model, processor, renders, accuracy_scenes: int = 100) -> dict
     found = errors[np.isfinite(errors)]
     report = {"where_mm_mean": float(found.mean()), "where_mm_p90": float(np.quantile(found, 0.9)),
               "where_mm_by_colour": {c: _mean_of_finite(errors[:, i]) for i, c in enumerate(COLOURS)},
-              "scenes": len(renders)}
+              "average_answer_mm": average_answer_mm(renders), "scenes": len(renders)}
     subset = _first(renders, accuracy_scenes)
     for kind in ("open", "in_bin", "colours"):
         report[f"{kind}_accuracy"] = answer_accuracy(model, processor, images[:len(subset)], subset, kind)
