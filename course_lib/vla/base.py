@@ -63,8 +63,8 @@ REBUILD_HINT = ("rebuild it with `python -m course_lib.vla.study --only record v
 LAYOUT_VERSION = 2
 """Bumped when a saved base changes meaning: 2 = a choice of vision tower (1: always the SigLIP ViT)."""
 VISION_TOWERS = ("resnet", "vit")
-RESNET_STRIDE = 32
-"""A ResNet halves the image five times: one token per 32 x 32 pixels."""
+RESNET_STRIDES = (32, 16)
+"""A ResNet halves the image five times: one token per 32 x 32 pixels; 16 dilates the last stage instead."""
 
 
 def action_token_name(bin_index: int) -> str:
@@ -82,6 +82,8 @@ class BaseModelConfig:
     resnet_channels: tuple[int, ...] = (32, 64, 128, 256)
     """Widths of the ResNet's four stages: half of ResNet-18's, 2.8 M parameters, 195 ms for a forward and
     backward pass of 16 images on one core (the full widths: 11.2 M, 570 ms)."""
+    resnet_stride: int = 32
+    """Pixels per image token: 32 (3 x 3 tokens at 96 pixels) or 16 (6 x 6, timm's ``output_stride``)."""
     patch_size: int = 12
     """ViT only: 12-pixel patches, 64 image tokens. With 8 (144 tokens) a training step took 1.5 s on one core."""
     vision_hidden: int = 128
@@ -96,6 +98,8 @@ class BaseModelConfig:
 
     def __post_init__(self) -> None:
         self.resnet_channels = tuple(self.resnet_channels)
+        if self.resnet_stride not in RESNET_STRIDES:
+            raise ValueError(f"resnet_stride={self.resnet_stride} is not one of {RESNET_STRIDES}.")
         if self.vision_tower not in VISION_TOWERS:
             raise ValueError(f"vision_tower={self.vision_tower!r} is unknown; choose one of {', '.join(VISION_TOWERS)}.")
         if self.image_size % self.token_stride:
@@ -113,7 +117,7 @@ class BaseModelConfig:
     @property
     def token_stride(self) -> int:
         """Pixels per image token along each side: the ResNet's stride or the ViT's patch."""
-        return RESNET_STRIDE if self.vision_tower == "resnet" else self.patch_size
+        return self.resnet_stride if self.vision_tower == "resnet" else self.patch_size
 
     @property
     def image_tokens(self) -> int:
@@ -208,7 +212,8 @@ def build_base_model(config: BaseModelConfig, tokenizer: PreTrainedTokenizerFast
 
 def resnet_tower_config(config: BaseModelConfig) -> TimmWrapperConfig:
     """The course's coordinate ResNet-18 with the stage widths of ``config``; its last feature map is the image tokens."""
-    return TimmWrapperConfig(architecture=towers.ARCHITECTURE, model_args={"channels": list(config.resnet_channels)},
+    model_args = {"channels": list(config.resnet_channels), "output_stride": config.resnet_stride}
+    return TimmWrapperConfig(architecture=towers.ARCHITECTURE, model_args=model_args,
                              hidden_size=config.resnet_channels[-1], do_pooling=False, num_labels=0)
 
 
@@ -257,9 +262,10 @@ def config_of(model: PreTrainedModel) -> BaseModelConfig:
     text_sizes = dict(text_hidden=text.hidden_size, text_layers=text.num_hidden_layers,
                       text_heads=text.num_attention_heads, text_intermediate=text.intermediate_size)
     if vision.model_type == "timm_wrapper":
-        image_size = RESNET_STRIDE * round(model.config.image_seq_length ** 0.5)
-        return BaseModelConfig(vision_tower="resnet", image_size=image_size,
-                               resnet_channels=tuple(vision.model_args["channels"]), **text_sizes)
+        stride = vision.model_args.get("output_stride", 32)
+        return BaseModelConfig(vision_tower="resnet", image_size=stride * round(model.config.image_seq_length ** 0.5),
+                               resnet_channels=tuple(vision.model_args["channels"]), resnet_stride=stride,
+                               **text_sizes)
     return BaseModelConfig(vision_tower="vit", image_size=vision.image_size, patch_size=vision.patch_size,
                            vision_hidden=vision.hidden_size, vision_layers=vision.num_hidden_layers,
                            vision_heads=vision.num_attention_heads, **text_sizes)

@@ -374,6 +374,7 @@ def _main(argv: list[str]) -> int:
     parser.add_argument("--output-dir", type=Path, required=True)
     parser.add_argument("--vision-tower", choices=["resnet", "vit"], default="resnet")
     parser.add_argument("--tiny", action="store_true", help="the tiny test architecture")
+    parser.add_argument("--resnet-stride", type=int, choices=[32, 16], default=32, help="pixels per image token")
     parser.add_argument("--render-cache", type=Path)
     positive = cli.at_least(1)
     for name, kind in (("steps", positive), ("batch-size", positive), ("lr", float), ("eval-every", positive),
@@ -382,8 +383,8 @@ def _main(argv: list[str]) -> int:
         parser.add_argument(f"--{name}", type=kind)
     args = vars(parser.parse_args(argv))
     del args["traceback"]
-    tower, tiny = args.pop("vision_tower"), args.pop("tiny")
-    model = BaseModelConfig.tiny(tower) if tiny else BaseModelConfig(vision_tower=tower)
+    tower, tiny, stride = args.pop("vision_tower"), args.pop("tiny"), args.pop("resnet_stride")
+    model = BaseModelConfig.tiny(tower) if tiny else BaseModelConfig(vision_tower=tower, resnet_stride=stride)
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     logging.getLogger("course_lib").setLevel(logging.INFO)
     result = train_vlm(VLMStageConfig(model=model, **{k: v for k, v in args.items() if v is not None}))
