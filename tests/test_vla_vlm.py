@@ -113,6 +113,10 @@ def test_the_vlm_stage_trains_measures_unseen_scenes_and_resumes(small_shards, t
     report = first.history[-1]
     assert report["scenes"] == 6 and set(report["where_mm_by_colour"]) == {"red", "blue", "green", "yellow", "purple"}
     assert 0 <= report["open_accuracy"] <= 1
+    saved_path = tmp_path / "vlm" / "vlm_config.json"
+    saved = json.loads(saved_path.read_text())
+    del saved["model"]["resnet_stride"], saved["number_l1_weight"]  # as saved before those settings existed
+    saved_path.write_text(json.dumps(saved))
     resumed = train_vlm(vlm_config(tmp_path / "vlm"), progress=False)
     assert resumed.step == 6 and [h["step"] for h in resumed.history] == [1, 3, 6]
     with pytest.raises(ValueError, match="other settings"):

@@ -231,7 +231,10 @@ class VLMRun:
         (config.output_dir / "vlm_config.json").write_text(json.dumps(config.to_json(), indent=2))
 
     def check_same_config(self) -> None:
-        saved = json.loads((self.config.output_dir / "vlm_config.json").read_text())
+        """Refuse to resume with other settings; a setting added since the run was saved takes its default."""
+        defaults = VLMStageConfig(output_dir=self.config.output_dir).to_json()
+        saved = {**defaults, **json.loads((self.config.output_dir / "vlm_config.json").read_text())}
+        saved["model"] = {**defaults["model"], **saved["model"]}
         current = self.config.to_json()
         differ = sorted(k for k in current if k not in ("output_dir", "threads", "max_minutes", "render_cache")
                         and saved.get(k) != current[k])
