@@ -115,32 +115,28 @@ def localisation_errors_mm(model, processor, images: np.ndarray, renders) -> np.
     return 1000 * np.linalg.norm(answers - renders.cube_xy, axis=-1)
 
 
-def answer_accuracy(model, processor, images: np.ndarray, renders, kind: str, batch_size: int = 64) -> float:
-    """Share of scenes where the greedy answer to a ``kind`` question ("open", "in_bin", "colours") is exactly right."""
+def answer_accuracy(model, processor, images: np.ndarray, renders, kind: str) -> float:
+    """Share of scenes where the greedy answer to a ``kind`` question ("open", "in_bin", "colours") is exactly right.
+
+    One scene at a time: answers differ in length, and a hundred short generations take a second or two.
+    """
     import torch
 
+    from course_lib.vla.prompt import pixel_values_from_frames
     from course_lib.vla.questions import scene_question
 
-    rng = np.random.default_rng(0)
-    right = 0
+    rng = np.random.default_rng(0)  # which cube an in_bin question names: the same every evaluation
     model.eval()
-    for start in range(0, len(renders), batch_size):
-        indices = np.arange(start, min(start + batch_size, len(renders)))
-        pairs = [scene_question(processor, renders, int(i), kind, rng) for i in indices]
-        for (prompt, answer), index in zip(pairs, indices):
-            tokens = torch.tensor([prompt])
-            pixels = _pixels(processor, images[index:index + 1])
-            with torch.no_grad():
-                out = model.generate(input_ids=tokens, attention_mask=torch.ones_like(tokens), pixel_values=pixels,
-                                     max_new_tokens=len(answer), do_sample=False)
-            right += out[0, len(prompt):].tolist() == answer
+    right = 0
+    for index in range(len(renders)):
+        prompt, answer = scene_question(processor, renders, index, kind, rng)
+        tokens = torch.tensor([prompt])
+        with torch.no_grad():
+            out = model.generate(input_ids=tokens, attention_mask=torch.ones_like(tokens), do_sample=False,
+                                 pixel_values=pixel_values_from_frames(processor, images[index:index + 1]),
+                                 max_new_tokens=len(answer))
+        right += out[0, len(prompt):].tolist() == answer
     return right / len(renders)
-
-
-def _pixels(processor, images: np.ndarray):
-    from course_lib.vla.prompt import pixel_values_from_frames
-
-    return pixel_values_from_frames(processor, images)
 
 
 def average_answer_mm(renders) -> float:
