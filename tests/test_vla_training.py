@@ -207,7 +207,7 @@ def test_a_setting_an_older_run_did_not_save_takes_its_default(pretrained, tmp_p
     older = replace(config, output_dir=tmp_path / "older")
     older.output_dir.mkdir()
     saved = older.to_json()
-    del saved["question_weight"]  # as if saved before the setting existed
+    del saved["question_weight"], saved["model"]["resnet_stride"]  # as if saved before the settings existed
     (older.output_dir / CONFIG_FILE).write_text(json.dumps(saved))
     check_resumable(older)  # this run uses the default, so it learns what the older one did
     with pytest.raises(ValueError, match="question_weight differ"):

@@ -134,7 +134,11 @@ def check_resumable(config: VLATrainConfig) -> None:
     saved_path = config.output_dir / CONFIG_FILE
     if not saved_path.is_file():
         return
-    saved = {**default_settings(config), **json.loads(saved_path.read_text())}
+    defaults = default_settings(config)
+    saved = {**defaults, **json.loads(saved_path.read_text())}
+    for name, value in defaults.items():  # nested settings (the model's sizes, LoRA's) gain fields too
+        if isinstance(value, dict) and isinstance(saved[name], dict):
+            saved[name] = {**value, **saved[name]}
     current = config.to_json()
     differ = sorted(name for name in set(saved) | set(current)
                     if name not in RESUME_MAY_CHANGE and saved.get(name) != current.get(name))
