@@ -194,3 +194,16 @@ def test_the_vlm_readme_tabulates_every_evaluation(course):
     readme = vlm_readme(course, {"history": history, "best_step": 1000})
     assert "| 500 | 118 | 235 | 118 | 10 % | 90 % | 50 % |" in readme and "step 1000 of" in readme
     assert "python -m course_lib.vla.study --ship-vlm" in readme and "scores 99 mm" in readme
+
+
+def test_the_shipped_vlm_stage_loads_and_its_record_backs_the_readme():
+    from course_lib.vla.study import SHIPPED_VLM
+    from course_lib.vla.vlm import load_vlm
+
+    model, processor = load_vlm(SHIPPED_VLM)
+    assert type(model).__name__ == "FastVlmForConditionalGeneration"
+    assert sum(path.stat().st_size for path in SHIPPED_VLM.iterdir()) < 25 * 2**20
+    progress = json.loads((SHIPPED_VLM / "vlm_progress.json").read_text())
+    best = next(entry for entry in progress["history"] if entry["step"] == progress["best_step"])
+    assert best["where_mm_mean"] == progress["best_where_mm"] < best["average_answer_mm"]
+    assert f"step {progress['best_step']} of" in (SHIPPED_VLM / "README.md").read_text()
