@@ -62,10 +62,10 @@ def generate_action_tokens(model: torch.nn.Module, batch: dict[str, torch.Tensor
     return torch.stack(chosen, dim=1)
 
 
-def generate_actions(model: torch.nn.Module, processor: LlavaProcessor, state_tok: ActionTokenizer,
-                     action_tok: ActionTokenizer, images: np.ndarray, instructions: list[str], states: np.ndarray,
-                     chunk_size: int, max_text_tokens: int = 64, shows_state: bool = True) -> np.ndarray:
-    """Actions ``(B, chunk_size, 6)`` in LeRobot units for a batch of frames, instructions and joint states.
+def prompt_batch(model: torch.nn.Module, processor: LlavaProcessor, state_tok: ActionTokenizer,
+                 action_tok: ActionTokenizer, images: np.ndarray, instructions: list[str], states: np.ndarray,
+                 max_text_tokens: int = 64, shows_state: bool = True) -> dict[str, torch.Tensor]:
+    """The prompts for a batch of frames, instructions and joint states, on the model's device.
 
     States outside the tokenizer's statistics are clipped and counted in ``state_tok.clipped_count``;
     ``shows_state=False`` hides them, for a model trained without the state (``state_dropout=1``).
@@ -74,7 +74,15 @@ def generate_actions(model: torch.nn.Module, processor: LlavaProcessor, state_to
     batch = build_batch(processor, state_tok, action_tok, images, instructions, states, max_text_tokens=max_text_tokens,
                         hide_state=np.full(len(states), not shows_state))
     device = next(model.parameters()).device
-    batch = {key: value.to(device) for key, value in batch.items()}
+    return {key: value.to(device) for key, value in batch.items()}
+
+
+def generate_actions(model: torch.nn.Module, processor: LlavaProcessor, state_tok: ActionTokenizer,
+                     action_tok: ActionTokenizer, images: np.ndarray, instructions: list[str], states: np.ndarray,
+                     chunk_size: int, max_text_tokens: int = 64, shows_state: bool = True) -> np.ndarray:
+    """Actions ``(B, chunk_size, 6)`` in LeRobot units for a batch of frames, instructions and joint states."""
+    batch = prompt_batch(model, processor, state_tok, action_tok, images, instructions, states, max_text_tokens,
+                         shows_state)
     was_training = model.training
     model.eval()
     try:
@@ -91,12 +99,10 @@ def generate_oft_actions(model: torch.nn.Module, head, processor: LlavaProcessor
     """Like :func:`generate_actions`, through an OFT head (:mod:`course_lib.vla.oft`): one pass, no decoding loop."""
     from course_lib.vla.oft import generate_chunk
 
-    states = _check_states(states)
-    batch = build_batch(processor, state_tok, action_tok, images, instructions, states, max_text_tokens=max_text_tokens,
-                        hide_state=np.full(len(states), not shows_state))
-    device = next(model.parameters()).device
-    batch = {key: value.to(device) for key, value in batch.items()}
-    return generate_chunk(model, head.to(device), batch, chunk_size, processor.tokenizer.pad_token_id, action_tok)
+    batch = prompt_batch(model, processor, state_tok, action_tok, images, instructions, states, max_text_tokens,
+                         shows_state)
+    head = head.to(next(model.parameters()).device)
+    return generate_chunk(model, head, batch, chunk_size, processor.tokenizer.pad_token_id, action_tok)
 
 
 def predict_action(model: torch.nn.Module, processor: LlavaProcessor, state_tok: ActionTokenizer,
