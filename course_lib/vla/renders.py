@@ -82,11 +82,6 @@ class Renders:
         """(N, 5) bool: the cube is in the scene and not in the bin."""
         return np.isfinite(self.cube_xy[..., 0]) & ~self.in_bin
 
-    @staticmethod
-    def concatenate(parts: list[Renders]) -> Renders:
-        names = ("images", "cube_xy", "in_bin", "gripper_xyz", "gripper_open")
-        return Renders(**{name: np.concatenate([getattr(part, name) for part in parts]) for name in names})
-
 
 def random_look(rng: np.random.Generator, settings: RenderSettings) -> Look:
     shift = rng.uniform(-settings.camera_shift_m, settings.camera_shift_m, size=3)
