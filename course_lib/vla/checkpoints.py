@@ -129,16 +129,25 @@ def default_settings(config: VLATrainConfig) -> dict:
     return type(config)(**{name: getattr(config, name) for name in RUN_IDENTITY}).to_json()
 
 
+def saved_with_defaults(saved_path: Path, defaults: dict) -> dict:
+    """The settings saved at ``saved_path``, with any setting added since (nested ones too) at its default.
+
+    A run saved by an older course version lacks those settings; taking the defaults lets it resume as long
+    as it would have learned the same thing. The VLA trainer and the VLM stage both check resumes with it.
+    """
+    saved = {**defaults, **json.loads(Path(saved_path).read_text())}
+    for name, value in defaults.items():  # nested settings (the model's sizes, LoRA's) gain fields too
+        if isinstance(value, dict) and isinstance(saved[name], dict):
+            saved[name] = {**value, **saved[name]}
+    return saved
+
+
 def check_resumable(config: VLATrainConfig) -> None:
     """Refuse to continue a run made with other settings: its checkpoint would mean something else."""
     saved_path = config.output_dir / CONFIG_FILE
     if not saved_path.is_file():
         return
-    defaults = default_settings(config)
-    saved = {**defaults, **json.loads(saved_path.read_text())}
-    for name, value in defaults.items():  # nested settings (the model's sizes, LoRA's) gain fields too
-        if isinstance(value, dict) and isinstance(saved[name], dict):
-            saved[name] = {**value, **saved[name]}
+    saved = saved_with_defaults(saved_path, default_settings(config))
     current = config.to_json()
     differ = sorted(name for name in set(saved) | set(current)
                     if name not in RESUME_MAY_CHANGE and saved.get(name) != current.get(name))

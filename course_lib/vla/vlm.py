@@ -228,9 +228,10 @@ class VLMRun:
 
     def check_same_config(self) -> None:
         """Refuse to resume with other settings; a setting added since the run was saved takes its default."""
-        defaults = VLMStageConfig(output_dir=self.config.output_dir).to_json()
-        saved = {**defaults, **json.loads((self.config.output_dir / "vlm_config.json").read_text())}
-        saved["model"] = {**defaults["model"], **saved["model"]}
+        from course_lib.vla.checkpoints import saved_with_defaults
+
+        saved = saved_with_defaults(self.config.output_dir / "vlm_config.json",
+                                    VLMStageConfig(output_dir=self.config.output_dir).to_json())
         current = self.config.to_json()
         differ = sorted(k for k in current if k not in ("output_dir", "threads", "max_minutes", "render_cache")
                         and saved.get(k) != current[k])
