@@ -142,8 +142,9 @@ def check_episodes_for_width(n_episodes: int | None, half_width: float = 0.10) -
 
 def check_action_token(answer: int | None, action_tok, value: float, joint: int) -> bool:
     """04b_finetune_vla, exercise 1: the token id of one joint value, by OpenVLA's rule, by hand."""
-    hint = ("x = 2·(value − low[j]) / (high[j] − low[j]) − 1 (clip to [−1, 1]); bin = floor((x + 1) / 2 · 256), at most "
-            "255; token = vocab_size − 1 − bin")
+    hint = ("normalise with the joint's q01/q99 (action_tok.low, action_tok.high) to [−1, 1], clipped; OpenVLA's 256 "
+            "edges are np.linspace(−1, 1, 256), np.digitize says which interval, and the token counts down from the "
+            "end of the vocabulary")
     if answer is None:
         return report_answer(None, "", hint)
     others_at_low = np.array(action_tok.low, dtype=float)

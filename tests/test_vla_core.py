@@ -86,6 +86,22 @@ def test_action_tokens_are_the_last_256_ids_and_bins_invert_exactly(tokenizer, t
     assert tokenizer.convert_tokens_to_ids(IMAGE) < action_tok.token_range[0]
 
 
+def test_tokens_follow_openvlas_rule_exactly():
+    """OpenVLA (prismatic/vla/action_tokenizer.py): 256 edges on [-1, 1], token = vocab - digitize, 255 centres."""
+    vocab = 32000  # Llama 2's, as in openvla/openvla-7b
+    tok = ActionTokenizer(low=-np.ones(6), high=np.ones(6), vocab_size=vocab)
+    # by hand: edges[127] = -1/255 and edges[128] = +1/255, so 0 lies in interval 128 -> token 32000 - 128
+    assert tok.encode(np.array([[0.0, -1.0, 1.0, 0.999, -0.999, 0.5]]))[0].tolist() == [31872, 31999, 31744, 31745,
+                                                                                      31999, 31808]
+    edges = np.linspace(-1, 1, 256)
+    values = np.random.default_rng(0).uniform(-1, 1, (200, 6))
+    assert np.array_equal(tok.encode(values), vocab - np.digitize(values, edges))
+    centres = (edges[:-1] + edges[1:]) / 2
+    tokens = tok.encode(values)
+    assert np.allclose(tok.decode(tokens), centres[np.clip(vocab - tokens - 1, 0, 254)])
+    assert tok.decode(np.full((1, 6), vocab - 256))[0, 0] == centres[-1]  # +1 decodes to the last centre
+
+
 def test_round_trip_within_half_a_bin_and_clipping_is_counted():
     tok = ActionTokenizer(low=np.zeros(6), high=np.full(6, 100.0), vocab_size=1000)
     values = np.random.default_rng(0).uniform(0, 100, (50, 6))
@@ -114,8 +130,17 @@ def test_constant_dimension_is_widened_and_stats_round_trip(tmp_path):
     assert np.all(tok.high > tok.low)
     assert np.isfinite(tok.decode(tok.encode(np.ones((1, 6))))).all()
     save_tokenizers(tmp_path, tok, tok)
+    saved = json.loads((tmp_path / "action_tokenizer.json").read_text())
+    assert np.array_equal(ActionTokenizer.from_stats(saved, vocab_size=1000).high, tok.high)  # LeRobot's q01/q99
     loaded, _ = load_tokenizers(tmp_path)
     assert np.array_equal(loaded.low, tok.low) and np.array_equal(loaded.high, tok.high)
+
+
+def test_statistics_saved_under_the_earlier_names_still_load(tmp_path):
+    path = tmp_path / "action_tokenizer.json"
+    path.write_text(json.dumps({"low": [0.0] * 6, "high": [2.0] * 6, "vocab_size": 1000, "n_bins": 256}))
+    loaded = ActionTokenizer.load(path)
+    assert np.array_equal(loaded.low, np.zeros(6)) and np.array_equal(loaded.high, np.full(6, 2.0))
 
 
 def test_missing_statistics_say_how_to_recompute(tmp_path):
@@ -129,6 +154,12 @@ def test_tokenizer_is_deterministic_and_splits_unknown_words(tokenizer):
     again = train_text_tokenizer(instruction_corpus())
     assert again.get_vocab() == tokenizer.get_vocab()
     assert len(tokenizer.tokenize("seize the magenta sphere")) > 4
+
+
+@pytest.mark.parametrize("instruction", ["pick the grün cube", "pick the 绿色 cube", "café ✓"])
+def test_letters_outside_ascii_survive_tokenization(tokenizer, instruction):
+    ids = tokenizer(instruction, add_special_tokens=False).input_ids
+    assert tokenizer.decode(ids) == instruction
 
 
 def test_config_json_round_trip():

@@ -86,7 +86,7 @@ def test_the_notebook_figures_draw():
 def test_the_token_exercise_accepts_the_rule_and_rejects_an_off_by_one(capsys):
     tok = _tokenizer()
     x = 2 * (10.0 - tok.low[0]) / (tok.high[0] - tok.low[0]) - 1
-    by_hand = tok.vocab_size - 1 - min(int(np.floor((x + 1) / 2 * 256)), 255)
+    by_hand = tok.vocab_size - int(np.digitize(x, np.linspace(-1, 1, 256)))
     assert exercises.check_action_token(by_hand, tok, 10.0, joint=0)
     assert not exercises.check_action_token(by_hand + 1, tok, 10.0, joint=0)
     assert not exercises.check_action_token(None, tok, 10.0, joint=0)

@@ -1,17 +1,20 @@
 """Turn continuous robot actions (and joint states) into language-model tokens and back.
 
 OpenVLA's idea: a language model can only output tokens, so each action dimension is normalised to
-[-1, 1] with the dataset's 1st/99th percentiles (BOUNDS_Q99), cut into 256 equal bins, and bin ``b`` is
-written as token id ``vocab_size - 1 - b`` -- the LAST 256 ids of the base vocabulary, which the course's
-own tokenizer reserves for ``<act_0>`` ... ``<act_255>``.
+[-1, 1] with the dataset's 1st/99th percentiles (q01 -> -1, q99 -> +1, values outside clipped) and
+written as one of the LAST 256 ids of the vocabulary, which the course's own tokenizer reserves for
+``<act_0>`` ... ``<act_255>``.
 
-Two deliberate differences from other code you may read:
+The convention is OpenVLA's exactly (``prismatic/vla/action_tokenizer.py``), so that a learner who moves
+to ``openvla/openvla-7b`` gets the same tokens for the same normalised values:
 
-* OpenVLA's own ``np.linspace(-1, 1, 256)`` + ``np.digitize`` yields 255 bin centres, not 256 (an
-  off-by-one quirk of using 256 *edges*). Here the edges are ``np.linspace(-1, 1, n_bins + 1)``, so there
-  are exactly ``n_bins`` bins and tokens <-> bins are exactly invertible.
-* Some tutorials normalise with each batch's min/max. Then the same action falls into different bins from
-  batch to batch and the model learns noise. Fixed dataset statistics (q01/q99) give every action one token.
+* ``np.linspace(-1, 1, 256)`` are bin *edges*: 255 intervals;
+* ``d = np.digitize(x, edges)`` is 1 ... 256 (256 only for x = +1 exactly) and the token is ``vocab_size - d``;
+* decoding returns the centre of interval ``d - 1``, clipped to the 255 centres.
+
+So 256 token ids are used but only 255 values come back: an off-by-one of the original that is kept on
+purpose here. (Some tutorials also normalise with each batch's min/max; then the same action falls into
+different bins from batch to batch and the model learns noise. Fixed q01/q99 give every action one token.)
 
 The joint STATE is tokenized into the prompt with a second instance of the same class (as pi0-FAST does);
 OpenVLA itself ignores proprioception and sees only the image and the instruction.
@@ -33,6 +36,9 @@ MIN_RANGE = 1e-6  # a dimension that never moves still needs a non-zero range to
 @dataclass
 class ActionTokenizer:
     """Per-dimension uniform binning between ``low`` (q01) and ``high`` (q99), mapped onto token ids.
+
+    ``n_bins`` is the number of token ids (and of bin edges), 256 as in OpenVLA; values decode to the
+    ``n_bins - 1`` interval centres.
 
     ``clipped_count`` counts values outside ``[low, high]`` that were clipped since the last
     :meth:`reset_clipped_count`, so bad or out-of-distribution input is clipped *and counted*, never silent.
@@ -73,7 +79,7 @@ class ActionTokenizer:
     @property
     def bin_width(self) -> np.ndarray:
         """Width of one bin per dimension, in the original units: the best precision the tokens can express."""
-        return (self.high - self.low) / self.n_bins
+        return (self.high - self.low) / (self.n_bins - 1)
 
     @property
     def token_range(self) -> tuple[int, int]:
@@ -88,19 +94,25 @@ class ActionTokenizer:
         if array.ndim == 0 or array.shape[-1] != self.dim:
             raise ValueError(f"{what} has shape {array.shape} but this tokenizer has {self.dim} dimensions; the last axis must be {self.dim}.")
 
+    @property
+    def edges(self) -> np.ndarray:
+        """OpenVLA's ``np.linspace(-1, 1, n_bins)``: the bin edges in normalised units."""
+        return np.linspace(-1.0, 1.0, self.n_bins)
+
     def encode_bins(self, values: np.ndarray) -> np.ndarray:
-        """Values ``(..., D)`` -> bin indices in ``[0, n_bins - 1]``; values outside [low, high] are clipped and counted."""
+        """Values ``(..., D)`` -> ``np.digitize(x, edges) - 1``, in ``[0, n_bins - 1]``; values outside [low, high]
+        are clipped and counted."""
         values = np.asarray(values, dtype=np.float64)
         self._check_last_dim(values, "values")
         if not np.isfinite(values).all():
             raise ValueError("values contain NaN or inf; check the sensor reading or the policy output before tokenizing.")
         self.clipped_count += int(((values < self.low) | (values > self.high)).sum())
         normalized = np.clip(2.0 * (values - self.low) / (self.high - self.low) - 1.0, -1.0, 1.0)
-        bins = np.floor((normalized + 1.0) / 2.0 * self.n_bins).astype(np.int64)
-        return np.clip(bins, 0, self.n_bins - 1)
+        return np.digitize(normalized, self.edges).astype(np.int64) - 1
 
     def bins_to_tokens(self, bins: np.ndarray) -> np.ndarray:
-        """Bin ``b`` -> token id ``vocab_size - 1 - b`` (OpenVLA counts bins down from the end of the vocabulary)."""
+        """Bin ``b`` -> token id ``vocab_size - 1 - b``, i.e. OpenVLA's ``vocab_size - digitize(x)``: counted down
+        from the end of the vocabulary."""
         return self.vocab_size - 1 - np.asarray(bins, dtype=np.int64)
 
     def tokens_to_bins(self, token_ids: np.ndarray) -> np.ndarray:
@@ -118,15 +130,16 @@ class ActionTokenizer:
         return self.bins_to_tokens(self.encode_bins(values))
 
     def decode(self, token_ids: np.ndarray) -> np.ndarray:
-        """Token ids ``(..., D)`` -> bin centres in original units ``(..., D)``; within half a bin of the input."""
+        """Token ids ``(..., D)`` -> interval centres in original units ``(..., D)``; within half a bin of the input."""
         token_ids = np.asarray(token_ids)
         self._check_last_dim(token_ids, "token_ids")
-        bins = self.tokens_to_bins(token_ids)
-        centres = -1.0 + (bins + 0.5) * (2.0 / self.n_bins)
-        return (centres + 1.0) / 2.0 * (self.high - self.low) + self.low
+        centres = (self.edges[:-1] + self.edges[1:]) / 2.0
+        normalized = centres[np.clip(self.tokens_to_bins(token_ids), 0, len(centres) - 1)]
+        return (normalized + 1.0) / 2.0 * (self.high - self.low) + self.low
 
     def to_dict(self) -> dict:
-        return {"low": self.low.tolist(), "high": self.high.tolist(), "vocab_size": self.vocab_size, "n_bins": self.n_bins}
+        """The statistics under LeRobot's names (``q01``, ``q99``), so :meth:`from_stats` reads them back."""
+        return {"q01": self.low.tolist(), "q99": self.high.tolist(), "vocab_size": self.vocab_size, "n_bins": self.n_bins}
 
     def save(self, path: str | Path) -> None:
         """Write the statistics as JSON: the model is useless without the exact bins it was trained with."""
@@ -143,7 +156,9 @@ class ActionTokenizer:
                 "dataset the model was trained on, or its tokens will mean different actions."
             )
         data = json.loads(path.read_text())
-        return cls(low=np.asarray(data["low"]), high=np.asarray(data["high"]), vocab_size=int(data["vocab_size"]), n_bins=int(data["n_bins"]))
+        if "low" in data:  # written before the statistics took LeRobot's names
+            data["q01"], data["q99"] = data.pop("low"), data.pop("high")
+        return cls.from_stats(data, vocab_size=int(data["vocab_size"]), n_bins=int(data["n_bins"]))
 
 
 def save_tokenizers(folder: str | Path, action_tok: ActionTokenizer, state_tok: ActionTokenizer) -> None:

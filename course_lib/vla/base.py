@@ -54,6 +54,8 @@ transformers_logging.disable_progress_bar()
 
 PAD, BOS, EOS, IMAGE = "<pad>", "<s>", "</s>", "<image>"
 N_ACTION_TOKENS = 256
+TEXT_VOCAB = 420
+"""Most text tokens: the 4 special ones, all 256 byte symbols, and the merges the course's prompts allow (about 150)."""
 COURSE_FILE = "course_vla.json"
 COLOURS = ("red", "blue", "green", "yellow", "purple")  # course_lib.sim.scene.CUBE_COLORS, without importing MuJoCo
 EXTRA_COLOURS = ("orange", "pink", "white", "black")
@@ -158,20 +160,21 @@ def instruction_corpus() -> list[str]:
     return sentences
 
 
-def train_text_tokenizer(corpus: list[str], vocab_size: int = 256) -> PreTrainedTokenizerFast:
+def train_text_tokenizer(corpus: list[str], vocab_size: int = TEXT_VOCAB) -> PreTrainedTokenizerFast:
     """Train a byte-level BPE (``vocab_size`` text tokens) and append the 256 action tokens at the end.
 
     Byte-level means no word is ever "unknown": a new word splits into smaller known pieces (down to single
-    characters). ``len(tokenizer)`` is ``vocab_size + 256`` at most and is the model's vocabulary size.
+    bytes, so a letter outside ASCII is kept as its UTF-8 bytes). ``len(tokenizer)`` is ``vocab_size + 256`` at most and is the model's vocabulary size.
     Training is deterministic for a given corpus.
     """
     specials = [PAD, BOS, EOS, IMAGE]
     tokenizer = Tokenizer(models.BPE())
     tokenizer.pre_tokenizer = pre_tokenizers.ByteLevel(add_prefix_space=False)
     tokenizer.decoder = decoders.ByteLevel()
-    printable_ascii = [c for c in pre_tokenizers.ByteLevel.alphabet() if c.isascii() and c.isprintable()]
+    # All 256 byte symbols, not only those in the corpus: then "grün" or "绿色" split into bytes the model
+    # has embeddings for, instead of losing the letters the corpus never showed.
     trainer = trainers.BpeTrainer(vocab_size=vocab_size, special_tokens=specials,
-                                  initial_alphabet=sorted(set(printable_ascii) | {"Ġ", "Ċ"}), show_progress=False)
+                                  initial_alphabet=pre_tokenizers.ByteLevel.alphabet(), show_progress=False)
     tokenizer.train_from_iterator(corpus, trainer=trainer)
     fast = PreTrainedTokenizerFast(tokenizer_object=tokenizer, pad_token=PAD, bos_token=BOS, eos_token=EOS,
                                    extra_special_tokens={"image_token": IMAGE})

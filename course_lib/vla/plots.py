@@ -30,7 +30,7 @@ def minmax_bins(batch: np.ndarray, n_bins: int = 256) -> np.ndarray:
     """
     low, high = batch.min(axis=0), batch.max(axis=0)
     scaled = 2 * (batch - low) / np.maximum(high - low, 1e-8) - 1
-    return np.clip(np.digitize(scaled, np.linspace(-1, 1, n_bins + 1)) - 1, 0, n_bins - 1)
+    return np.digitize(scaled, np.linspace(-1, 1, n_bins)) - 1  # OpenVLA's edges, on the wrong statistics
 
 
 def plot_tokenization(action_tok: ActionTokenizer, episode_actions: np.ndarray, joint: int = 0):
