@@ -113,6 +113,8 @@ def test_the_vlm_stage_trains_measures_unseen_scenes_and_resumes(small_shards, t
     report = first.history[-1]
     assert report["scenes"] == 6 and set(report["where_mm_by_colour"]) == {"red", "blue", "green", "yellow", "purple"}
     assert 0 <= report["open_accuracy"] <= 1
+    assert set(report["seeing_mm_by_target"]) == {"red", "blue", "green", "yellow", "purple", "gripper"}
+    assert np.isfinite(report["seeing_mm_mean"]) and (tmp_path / "vlm" / "last" / "seeing_head.safetensors").is_file()
     saved_path = tmp_path / "vlm" / "vlm_config.json"
     saved = json.loads(saved_path.read_text())
     del saved["model"]["resnet_stride"], saved["number_l1_weight"]  # as saved before those settings existed
@@ -121,6 +123,31 @@ def test_the_vlm_stage_trains_measures_unseen_scenes_and_resumes(small_shards, t
     assert resumed.step == 6 and [h["step"] for h in resumed.history] == [1, 3, 6]
     with pytest.raises(ValueError, match="other settings"):
         train_vlm(vlm_config(tmp_path / "vlm", steps=6, lr=0.5), progress=False)
+
+
+def test_a_run_saved_before_the_seeing_head_resumes_only_without_it(small_shards, tmp_path):
+    train_vlm(vlm_config(tmp_path / "vlm", max_minutes=1e-9, seeing_weight=0.0), progress=False)
+    saved_path = tmp_path / "vlm" / "vlm_config.json"
+    saved = json.loads(saved_path.read_text())
+    del saved["seeing_weight"]
+    saved_path.write_text(json.dumps(saved))
+    with pytest.raises(ValueError, match="seeing_weight"):
+        train_vlm(vlm_config(tmp_path / "vlm"), progress=False)
+    assert train_vlm(vlm_config(tmp_path / "vlm", seeing_weight=0.0), progress=False).step == 6
+
+
+def test_the_seeing_head_learns_from_present_targets_only(scenes):
+    from course_lib.vla.seeing import TARGETS, SeeingHead, normalised_targets, seeing_loss, to_metres
+
+    targets = normalised_targets(scenes, np.arange(len(scenes)))
+    assert targets.shape == (len(scenes), len(TARGETS), 2)
+    absent = ~np.isfinite(scenes.cube_xy[..., 0])
+    assert absent.any() and torch.isnan(targets[:, :5, 0][torch.from_numpy(absent)]).all()
+    assert np.allclose(to_metres(targets)[:, 5], scenes.gripper_xyz[:, :2], atol=1e-6)
+    head = SeeingHead(8)
+    loss = seeing_loss(head, torch.randn(len(scenes), 9, 8), targets)
+    loss.backward()
+    assert torch.isfinite(loss) and all(torch.isfinite(p.grad).all() for p in head.parameters())
 
 
 def test_pretraining_starts_from_the_vlm_stage_weights(small_shards, good_root, tmp_path):

@@ -55,7 +55,7 @@ STUDY_SIZES = {
                         act_steps=4, eval_episodes=2, notebook_episodes=2, model=BaseModelConfig.tiny(), eval_every=2),
     # Measured on a 2-core CPU, one thread per run: pretraining with its questions ≈ 1.5–1.9 steps/s; the
     # shipped base stopped early at step 3000 (best at 2000) after 33 min. LoRA and scratch runs ≈ 2–3.5 steps/s.
-    "workshop": StudySizes(pretrain_episodes=600, demos=(10, 25, 50), vlm_steps=6000, pretrain_steps=3000, lora_steps=1000,
+    "workshop": StudySizes(pretrain_episodes=600, demos=(10, 25, 50), vlm_steps=3000, pretrain_steps=3000, lora_steps=1000,
                            scratch_steps=1500, act_steps=1500, eval_episodes=100,
                            notebook_episodes=20),
     "full": StudySizes(pretrain_episodes=1000, demos=(10, 25, 50), vlm_steps=30_000, pretrain_steps=30_000, lora_steps=3000,

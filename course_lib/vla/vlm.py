@@ -52,6 +52,8 @@ class VLMStageConfig:
     grad_clip_norm: float = 1.0
     number_l1_weight: float = 5.0
     """Weight of :func:`course_lib.vla.losses.expected_bin_l1` beside the cross-entropy on number answers."""
+    seeing_weight: float = 1.0
+    """Weight of the tower's own localisation loss (:mod:`course_lib.vla.seeing`); 0 trains on answers only."""
     scene_passes: int = 4
     """Times each rendered scene is used on average (with a ±4 px shift each time): 6000 steps of 32 at 4
     passes draw 48 shards, 48,000 different scenes."""
@@ -146,18 +148,32 @@ def average_answer_mm(renders) -> float:
     return float(1000 * np.linalg.norm(positions - positions.mean(axis=0), axis=1).mean())
 
 
-def vision_report(model, processor, renders, accuracy_scenes: int = 100) -> dict:
-    """What the model sees on ``renders``: localisation error per colour (mean, p90) and answer accuracies."""
+def vision_report(model, processor, renders, accuracy_scenes: int = 100, seeing_head=None) -> dict:
+    """What the model sees on ``renders``: localisation error per colour (mean, p90) and answer accuracies.
+
+    With the stage's ``seeing_head``, also how far the tower itself points from each cube and the gripper.
+    """
     images = model_images(processor, renders.images)
     errors = localisation_errors_mm(model, processor, images, renders)
     found = errors[np.isfinite(errors)]
     report = {"where_mm_mean": float(found.mean()), "where_mm_p90": float(np.quantile(found, 0.9)),
               "where_mm_by_colour": {c: _mean_of_finite(errors[:, i]) for i, c in enumerate(COLOURS)},
               "average_answer_mm": average_answer_mm(renders), "scenes": len(renders)}
+    if seeing_head is not None:
+        report.update(_seeing_report(model, processor, seeing_head, images, renders))
     subset = _first(renders, accuracy_scenes)
     for kind in ("open", "in_bin", "colours"):
         report[f"{kind}_accuracy"] = answer_accuracy(model, processor, images[:len(subset)], subset, kind)
     return report
+
+
+def _seeing_report(model, processor, seeing_head, images: np.ndarray, renders) -> dict:
+    from course_lib.vla.seeing import TARGETS, seeing_errors_mm
+
+    errors = seeing_errors_mm(model, processor, seeing_head, images, renders)
+    cubes = errors[:, :len(COLOURS)]
+    return {"seeing_mm_mean": float(cubes[np.isfinite(cubes)].mean()),
+            "seeing_mm_by_target": {t: _mean_of_finite(errors[:, i]) for i, t in enumerate(TARGETS)}}
 
 
 def _mean_of_finite(values: np.ndarray) -> float:
@@ -217,7 +233,9 @@ class VLMRun:
         else:
             tokenizer = train_text_tokenizer(instruction_corpus())
             self.model, self.processor = build_base_model(config.model, tokenizer), build_processor(config.model, tokenizer)
-        self.optimizer = torch.optim.AdamW(self.model.parameters(), lr=config.lr)
+        self.seeing_head = self.build_seeing_head(last)
+        parameters = list(self.model.parameters()) + list(self.seeing_head.parameters() if self.seeing_head else [])
+        self.optimizer = torch.optim.AdamW(parameters, lr=config.lr)
         self.step, self.history, self.best = 0, [], (math.inf, None)
         if (last / STATE_FILE).is_file():
             self.restore(last)
@@ -226,12 +244,26 @@ class VLMRun:
         config.output_dir.mkdir(parents=True, exist_ok=True)
         (config.output_dir / "vlm_config.json").write_text(json.dumps(config.to_json(), indent=2))
 
+    def build_seeing_head(self, last: Path):
+        """The tower's localisation head (None when ``seeing_weight`` is 0), restored from ``last/`` on resume."""
+        from safetensors.torch import load_model
+
+        from course_lib.vla.seeing import HEAD_FILE, SeeingHead
+
+        if not self.config.seeing_weight:
+            return None
+        head = SeeingHead(self.model.config.text_config.hidden_size)
+        if (last / HEAD_FILE).is_file():
+            load_model(head, last / HEAD_FILE)
+        return head
+
     def check_same_config(self) -> None:
-        """Refuse to resume with other settings; a setting added since the run was saved takes its default."""
+        """Refuse to resume with other settings; a setting added since the run was saved takes the value that
+        reproduces that run (no seeing head: it came later)."""
         from course_lib.vla.checkpoints import saved_with_defaults
 
-        saved = saved_with_defaults(self.config.output_dir / "vlm_config.json",
-                                    VLMStageConfig(output_dir=self.config.output_dir).to_json())
+        before_the_setting = VLMStageConfig(output_dir=self.config.output_dir, seeing_weight=0.0)
+        saved = saved_with_defaults(self.config.output_dir / "vlm_config.json", before_the_setting.to_json())
         current = self.config.to_json()
         differ = sorted(k for k in current if k not in ("output_dir", "threads", "max_minutes", "render_cache")
                         and saved.get(k) != current[k])
@@ -266,6 +298,7 @@ class VLMRun:
 
         from course_lib.vla.losses import expected_bin_l1
         from course_lib.vla.questions import position_tokenizer, scene_question_batch
+        from course_lib.vla.seeing import image_tokens_of, normalised_targets, seeing_loss
         from course_lib.vla.train import learning_rate, random_shift
 
         renders, images = self.current_shard()
@@ -277,11 +310,16 @@ class VLMRun:
         output = self.model(**batch)
         loss = output.loss + self.config.number_l1_weight * expected_bin_l1(
             output.logits, batch["labels"], position_tokenizer(len(self.processor.tokenizer)).token_range)
+        if self.seeing_head is not None:
+            tokens = image_tokens_of(output, len(indices))
+            loss = loss + self.config.seeing_weight * seeing_loss(self.seeing_head, tokens,
+                                                                  normalised_targets(renders, indices))
         if not torch.isfinite(loss):
             return loss.item()
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        torch.nn.utils.clip_grad_norm_(self.model.parameters(), self.config.grad_clip_norm)
+        torch.nn.utils.clip_grad_norm_([p for group in self.optimizer.param_groups for p in group["params"]],
+                                       self.config.grad_clip_norm)
         self.optimizer.step()
         self.step += 1
         return loss.detach().item()
@@ -289,21 +327,26 @@ class VLMRun:
     def evaluate_and_save(self, loss: float) -> dict:
         import torch
 
-        report = {"step": self.step, "train_loss": loss, **vision_report(self.model, self.processor, self.eval_renders)}
+        report = {"step": self.step, "train_loss": loss,
+                  **vision_report(self.model, self.processor, self.eval_renders, seeing_head=self.seeing_head)}
         self.history.append(report)
         if report["where_mm_mean"] < self.best[0]:
             self.best = (report["where_mm_mean"], self.step)
             save_vlm(self.config.output_dir / "best", self.model, self.processor, self.config, self.step)
         save_vlm(self.config.output_dir / "last", self.model, self.processor, self.config, self.step,
-                 {"optimizer": self.optimizer.state_dict(), "torch_rng": torch.get_rng_state()})
+                 {"optimizer": self.optimizer.state_dict(), "torch_rng": torch.get_rng_state()}, self.seeing_head)
         progress = {"step": self.step, "history": self.history, "best_where_mm": self.best[0],
                     "best_step": self.best[1], "numpy_rng": self.rng.bit_generator.state}
         (self.config.output_dir / VLM_FILE).write_text(json.dumps(progress, indent=2))
         return report
 
 
-def save_vlm(folder: Path, model, processor, config: VLMStageConfig, step: int, training_state: dict | None = None) -> None:
-    """Weights (safetensors), processor and sizes, replaced only once complete; a VLA pretraining run starts from it."""
+def save_vlm(folder: Path, model, processor, config: VLMStageConfig, step: int, training_state: dict | None = None,
+             seeing_head=None) -> None:
+    """Weights (safetensors), processor and sizes, replaced only once complete; a VLA pretraining run starts from it.
+
+    ``training_state`` and ``seeing_head`` are what a resumed run needs besides the model; a VLA never reads them.
+    """
     import shutil
 
     import torch
@@ -319,6 +362,12 @@ def save_vlm(folder: Path, model, processor, config: VLMStageConfig, step: int, 
                                                    "metadata": metadata}, indent=2))
     if training_state is not None:
         torch.save(training_state, partial / STATE_FILE)
+    if seeing_head is not None:
+        from safetensors.torch import save_model
+
+        from course_lib.vla.seeing import HEAD_FILE
+
+        save_model(seeing_head, partial / HEAD_FILE)
     shutil.rmtree(folder, ignore_errors=True)
     partial.rename(folder)
 
@@ -355,8 +404,9 @@ def train_vlm(config: VLMStageConfig, progress: bool = True) -> VLMStageResult:
         out_of_time = deadline is not None and time.perf_counter() > deadline
         if run.step % config.eval_every == 0 or run.step == config.steps or out_of_time:
             report = run.evaluate_and_save(loss)
-            bar.set_postfix(loss=f"{loss:.3f}", where_mm=f"{report['where_mm_mean']:.1f}")
-            log.info("step %d: %s", run.step, {k: v for k, v in report.items() if k != "where_mm_by_colour"})
+            bar.set_postfix(loss=f"{loss:.3f}", where_mm=f"{report['where_mm_mean']:.1f}",
+                            seeing_mm=f"{report.get('seeing_mm_mean', math.nan):.1f}")
+            log.info("step %d: %s", run.step, {k: v for k, v in report.items() if not k.endswith(("_colour", "_target"))})
         if out_of_time:
             stop_reason = "time_budget"
             break
@@ -377,7 +427,8 @@ def _main(argv: list[str]) -> int:
     parser.add_argument("--resnet-stride", type=int, choices=[32, 16], default=32, help="pixels per image token")
     parser.add_argument("--render-cache", type=Path)
     positive = cli.at_least(1)
-    for name, kind in (("steps", positive), ("batch-size", positive), ("lr", float), ("eval-every", positive),
+    for name, kind in (("steps", positive), ("batch-size", positive), ("lr", float), ("seeing-weight", float),
+                       ("eval-every", positive),
                        ("eval-scenes", positive), ("scene-passes", positive), ("max-minutes", float),
                        ("seed", int), ("threads", positive)):
         parser.add_argument(f"--{name}", type=kind)
