@@ -24,6 +24,7 @@ from course_lib.deploy.robot_client import SimRobot, run_episode
 from course_lib.sim import task_for
 
 INSTRUCTION = task_for("red")
+TOKEN = "a-shared-token-of-31-characters"  # a server refuses a token shorter than 16 characters
 
 
 @pytest.fixture
@@ -119,15 +120,15 @@ def test_the_unix_socket_is_owner_only_and_the_umask_is_restored(socket_path):
 
 
 def test_over_tcp_loopback_on_a_port_the_system_chooses():
-    with GrpcPolicyServer(DummyPolicy(), tcp="127.0.0.1:0").start() as server:
+    with GrpcPolicyServer(DummyPolicy(), tcp="127.0.0.1:0", token=TOKEN).start() as server:
         host, port = server.tcp_address
         assert host == "127.0.0.1" and port > 0
-        with GrpcPolicyClient(tcp=f"127.0.0.1:{port}", timeout_s=5.0) as client:
+        with GrpcPolicyClient(tcp=f"127.0.0.1:{port}", token=TOKEN, timeout_s=5.0) as client:
             assert client.health()["status"] == "ok"
             assert client.check_features(features_of(observation())) == DummyPolicy().features
             assert client.infer(observation(), INSTRUCTION).chunk.shape == (10, 6)
         with pytest.raises(ValueError, match=f"cannot listen on tcp 127.0.0.1:{port}"):  # taken, not shared
-            GrpcPolicyServer(DummyPolicy(), tcp=("127.0.0.1", port))
+            GrpcPolicyServer(DummyPolicy(), tcp=("127.0.0.1", port), token=TOKEN)
 
 
 # ── Refusals ────────────────────────────────────────────────────────────────────────────────
@@ -171,12 +172,12 @@ def test_an_oversized_body_is_refused_by_grpc_and_the_server_serves_on(server):
 def test_listening_beyond_loopback_needs_a_token():
     with pytest.raises(ValueError, match="puts the policy server on the network.*token"):
         GrpcPolicyServer(DummyPolicy(), tcp="0.0.0.0:0")
-    GrpcPolicyServer(DummyPolicy(), tcp="0.0.0.0:0", token="s3cret").close()
+    GrpcPolicyServer(DummyPolicy(), tcp="0.0.0.0:0", token=TOKEN).close()
 
 
 def test_only_the_right_token_is_answered():
-    with GrpcPolicyServer(DummyPolicy(), tcp="127.0.0.1:0", token="s3cret").start() as server:
-        with GrpcPolicyClient(tcp=server.tcp_address, token="s3cret") as client:
+    with GrpcPolicyServer(DummyPolicy(), tcp="127.0.0.1:0", token=TOKEN).start() as server:
+        with GrpcPolicyClient(tcp=server.tcp_address, token=TOKEN) as client:
             assert client.health()["status"] == "ok"
         with GrpcPolicyClient(tcp=server.tcp_address, token="guess") as client:
             with pytest.raises(ServerError, match="wrong token"):

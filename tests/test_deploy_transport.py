@@ -28,6 +28,7 @@ from course_lib.deploy.protocol import (
 from course_lib.deploy.server import PolicyServer
 
 INSTRUCTION = "pick the red cube and place it in the bin"
+TOKEN = "a-shared-token-of-31-characters"  # a server refuses a token shorter than 16 characters
 
 
 # ── Helpers ─────────────────────────────────────────────────────────────────────────────────
@@ -321,13 +322,13 @@ def test_a_stuck_client_does_not_hold_up_the_others(server):
 def test_listening_beyond_loopback_needs_a_token():
     with pytest.raises(ValueError, match="puts the policy server on the network.*token"):
         PolicyServer(DummyPolicy(), tcp="0.0.0.0:0")
-    PolicyServer(DummyPolicy(), tcp="0.0.0.0:0", token="s3cret").close()
+    PolicyServer(DummyPolicy(), tcp="0.0.0.0:0", token=TOKEN).close()
 
 
 def test_over_tcp_with_a_token_only_the_right_token_is_answered():
     sent = observation()
-    with PolicyServer(DummyPolicy(), tcp="127.0.0.1:0", token="s3cret").start() as server:
-        with PolicyClient(tcp=server.tcp_address, token="s3cret") as client:
+    with PolicyServer(DummyPolicy(), tcp="127.0.0.1:0", token=TOKEN).start() as server:
+        with PolicyClient(tcp=server.tcp_address, token=TOKEN) as client:
             chunk = client.infer(sent, INSTRUCTION).chunk
         assert np.array_equal(chunk, DummyPolicy().predict_chunk(sent, INSTRUCTION))
         with PolicyClient(tcp=server.tcp_address, token="guess") as client:

@@ -18,11 +18,13 @@ raw bytes, and the course's protocol (versioned in its header) is the schema.
 
 Everything else is the course's server, shared rather than copied: :class:`GrpcPolicyServer` answers
 with :class:`~course_lib.deploy.server.PolicyService` (the same token, feature and NaN checks, the same
-``error`` replies), listens where :class:`~course_lib.deploy.server.PolicyServer` would (an owner-only
-Unix socket, or TCP on loopback unless a token is set), and :class:`GrpcPolicyClient` raises the same
-:class:`~course_lib.deploy.client.ServerError` and :class:`~course_lib.deploy.client.ServerUnavailable`
-as :class:`~course_lib.deploy.client.PolicyClient`, so :func:`~course_lib.deploy.robot_client.run_episode`
-drives a robot through either.
+``error`` replies, the same "busy" when the model's queue is full), listens where
+:class:`~course_lib.deploy.server.PolicyServer` would (an owner-only Unix socket, or TCP with a token), and
+:class:`GrpcPolicyClient` raises the same :class:`~course_lib.deploy.client.ServerError`,
+:class:`~course_lib.deploy.client.ServerUnavailable` and :class:`~course_lib.deploy.client.ServerBusy` as
+:class:`~course_lib.deploy.client.PolicyClient`, so :func:`~course_lib.deploy.robot_client.run_episode`
+drives a robot through either. gRPC cannot say which process listens on a Unix socket, so the client
+checks the socket file's owner instead (the user who bound it) before its first call.
 
     python -m course_lib.deploy.server --transport grpc --kind dummy --socket /tmp/policy.sock
 
@@ -39,22 +41,25 @@ from typing import Self
 
 import grpc
 
-from course_lib.deploy.client import PolicyClientBase, ServerError, ServerUnavailable
+from course_lib.deploy.client import PolicyClientBase, ServerBusy, ServerError, ServerUnavailable
 from course_lib.deploy.policies import ChunkPolicy
 from course_lib.deploy.protocol import MAX_MESSAGE_BYTES, Message, decode, describe_address
 from course_lib.deploy.server import (
-    PolicyService, cannot_listen, prepare_socket_path, require_token_beyond_loopback, where_to_listen,
+    IDLE_TIMEOUT_S, PRIVATE_SOCKET_EXAMPLE, PolicyService, cannot_listen, prepare_socket_path, require_token_on_tcp,
+    where_to_listen,
 )
 
 SERVICE, METHOD = "so100.PolicyServer", "Call"
 METHOD_PATH = f"/{SERVICE}/{METHOD}"
 """The one method, as a client names it: a course message in, a course message out."""
 WORKER_THREADS = 4
-"""Calls answered at once (the policy itself still answers one at a time; health need not wait for it)."""
+"""Calls answered at once (the policy itself still answers one at a time; health need not wait for it). A call
+beyond them is refused at once with ``RESOURCE_EXHAUSTED`` (the client's "busy") rather than queued unseen."""
 MESSAGE_LIMITS = [("grpc.max_receive_message_length", MAX_MESSAGE_BYTES),
                   ("grpc.max_send_message_length", MAX_MESSAGE_BYTES)]
 """gRPC's own limit (4 MiB by default) set to the protocol's: larger bodies are refused before they are read."""
-SERVER_OPTIONS = [*MESSAGE_LIMITS, ("grpc.so_reuseport", 0)]  # a second server on a used port fails, not shares it
+SERVER_OPTIONS = [*MESSAGE_LIMITS, ("grpc.so_reuseport", 0),  # a second server on a used port fails, not shares it
+                  ("grpc.max_connection_idle_ms", int(IDLE_TIMEOUT_S * 1000))]  # a quiet client reconnects by itself
 CLIENT_OPTIONS = [*MESSAGE_LIMITS, ("grpc.enable_http_proxy", 0)]  # never through $http_proxy to a robot's server
 OWNER_ONLY_UMASK = 0o177
 """The socket file is born with mode 0o600: gRPC listens as soon as it binds, so a chmod after would come late."""
@@ -74,9 +79,10 @@ class GrpcPolicyServer(PolicyService):
         self.socket_path, tcp_address = where_to_listen(socket_path, tcp)
         super().__init__(policy, token)
         self.tcp_address: tuple[str, int] | None = None
-        call = grpc.unary_unary_rpc_method_handler(lambda body, _context: self.answer_encoded(body))
+        call = grpc.unary_unary_rpc_method_handler(
+            lambda body, context: self.answer_encoded(body, client_gone=lambda: not context.is_active()))
         self._workers = futures.ThreadPoolExecutor(WORKER_THREADS, thread_name_prefix="policy-grpc")
-        self._server = grpc.server(self._workers, options=SERVER_OPTIONS,
+        self._server = grpc.server(self._workers, options=SERVER_OPTIONS, maximum_concurrent_rpcs=WORKER_THREADS,
                                    handlers=[grpc.method_handlers_generic_handler(SERVICE, {METHOD: call})])
         self._started = self._closed = False
         if self.socket_path is not None:
@@ -122,13 +128,13 @@ class GrpcPolicyServer(PolicyService):
         try:
             self._server.add_insecure_port(_target(path, None))
         except RuntimeError as error:  # gRPC says only "Failed to bind"
-            raise ValueError(f"cannot listen on unix socket {path}: does its folder exist, and may you write "
-                             "there? Choose another path, e.g. /tmp/policy.sock") from error
+            raise ValueError(f"cannot listen on unix socket {path}: may you write to {path.parent}? Choose another "
+                             f"path, e.g. {PRIVATE_SOCKET_EXAMPLE}") from error
         finally:
             os.umask(previous)
 
     def _listen_tcp(self, host: str, port: int) -> None:
-        require_token_beyond_loopback(host, port, self.token)
+        require_token_on_tcp(host, port, self.token)
         try:
             bound_port = self._server.add_insecure_port(_target(None, (host, port)))
         except RuntimeError as error:
@@ -145,8 +151,8 @@ class GrpcPolicyClient(PolicyClientBase):
     start_command = "python -m course_lib.deploy.server --transport grpc"
 
     def __init__(self, socket_path: str | Path | None = None, tcp: str | tuple[str, int] | None = None,
-                 token: str | None = None, timeout_s: float = 1.0):
-        super().__init__(socket_path, tcp, token, timeout_s)
+                 token: str | None = None, timeout_s: float = 1.0, server_uid: int | None = None):
+        super().__init__(socket_path, tcp, token, timeout_s, server_uid)
         self._channel: grpc.Channel | None = None
         self._call: grpc.UnaryUnaryMultiCallable | None = None
 
@@ -162,6 +168,7 @@ class GrpcPolicyClient(PolicyClientBase):
 
     def _connect(self) -> None:
         if self._channel is None:  # gRPC connects on the first call, not here
+            self._check_socket_owner()
             self._channel = grpc.insecure_channel(_target(self.socket_path, self.tcp_address), CLIENT_OPTIONS)
             self._call = self._channel.unary_unary(METHOD_PATH)
 
@@ -172,10 +179,22 @@ class GrpcPolicyClient(PolicyClientBase):
             raise self._failure(error) from error
         return decode(reply, sender="server", receiver="client")
 
+    def _check_socket_owner(self) -> None:
+        """Refuse a socket file another user bound: whoever took the path before your server did."""
+        if self.socket_path is None:
+            return
+        try:
+            self._check_owner(self.socket_path.stat().st_uid)
+        except FileNotFoundError:  # no server yet: the call says so
+            pass
+
     def _failure(self, error: grpc.RpcError) -> ServerUnavailable | ServerError:
         """What a failed call means: no answer (hold still and retry), or gRPC's "no" (retrying will not help)."""
         code = error.code()
-        if code not in UNAVAILABLE_CODES:  # e.g. RESOURCE_EXHAUSTED, or UNIMPLEMENTED from a server that is not ours
+        if code == grpc.StatusCode.RESOURCE_EXHAUSTED:  # every worker busy (this client never sends a body too large)
+            return ServerBusy(f"the policy server at {self.where} is busy ({error.details()}): retry in a moment, or "
+                              "let fewer clients share it")
+        if code not in UNAVAILABLE_CODES:  # e.g. UNIMPLEMENTED from a server that is not ours
             return ServerError(f"the gRPC call to {self.where} failed with {code.name}: {error.details()}")
         # A fresh channel for the next call: this one would wait out gRPC's reconnect backoff (1 s, then longer)
         # before trying a restarted server.

@@ -182,3 +182,24 @@ def observation_problem(observation: dict[str, np.ndarray], features: Features) 
     if not problems:
         return None
     return f"observation {'; '.join(problems)} (the policy expects {describe_features(features)})"
+
+
+def observation_value_problem(observation: dict[str, np.ndarray]) -> str | None:
+    """Why the values of ``observation`` (which fits the features) must not reach a model, or ``None``.
+
+    NaN or infinity, which a model turns into NaN actions or, worse, into finite nonsense; and empty
+    arrays, which a free size (``ANY_SIZE``) would let through.
+    """
+    problems = [problem for name, array in observation.items() if (problem := _value_problem(name, array))]
+    return f"observation {'; '.join(problems)}" if problems else None
+
+
+def _value_problem(name: str, array: np.ndarray) -> str | None:
+    if array.size == 0:
+        return f"{name!r} is empty (shape {format_shape(list(array.shape))}): send what the sensor read"
+    if array.dtype.kind == "f":
+        non_finite = int(array.size - np.count_nonzero(np.isfinite(array)))
+        if non_finite:
+            return (f"{name!r} holds {non_finite} NaN or infinite value{'s' if non_finite > 1 else ''}: check what "
+                    "fills it (a servo that did not answer, a division by zero) before asking for actions")
+    return None

@@ -10,15 +10,23 @@ Why not pickle: unpickling runs whatever code the bytes ask for, so anyone who c
 could take over the process that drives the robot. Here the receiver only ever parses JSON and copies
 bytes into arrays of a dtype it allows and a shape it has checked; a malformed message is refused with a
 :class:`ProtocolError` that names the problem. Every length is checked against a limit *before* the
-bytes are read, so a wrong or hostile length cannot make the receiver allocate gigabytes.
+bytes are read, and memory grows only as bytes actually arrive, so neither a hostile length nor a peer
+that announces 32 MiB and sends ten bytes makes the receiver allocate what it announced.
+
+An ``error`` reply carries a ``message``; one whose ``code`` is :data:`BUSY` says that the server is up
+but has no room for the request now, and that the same request a moment later will do.
 """
 
 from __future__ import annotations
 
+import ipaddress
 import json
 import math
+import reprlib
 import socket
 import struct
+import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -34,6 +42,10 @@ DTYPES = ("uint8", "float32", "float64", "int64", "bool")
 """The only array types that travel: camera frames, joints and actions, counters, masks."""
 RESERVED_KEYS = ("v", "type", "arrays")
 """Header keys the protocol itself uses; a message's fields may not take them."""
+BUSY = "busy"
+"""The ``code`` of an ``error`` reply from a server with more requests than it can answer in time: retry."""
+RECV_CHUNK_BYTES = 1024 * 1024
+"""The most one ``recv`` asks for: what a message announces is allocated as it arrives, never ahead."""
 
 _LENGTH = struct.Struct(">I")
 
@@ -56,19 +68,28 @@ class Message:
 
 
 def parse_tcp_address(text: str) -> tuple[str, int]:
-    """``"HOST:PORT"`` (an IPv4 address or a host name) as ``(host, port)``, or a clear error."""
+    """``"HOST:PORT"`` (an IPv4 address, a host name, or an IPv6 address as ``[::1]:5555``) as ``(host, port)``."""
     host, separator, port = text.rpartition(":")
-    if not separator or not host or not port.isdigit() or int(port) > 65535:
-        raise ValueError(f"{text!r} is not a TCP address: write HOST:PORT, e.g. 127.0.0.1:5555")
+    if host.startswith("[") and host.endswith("]"):
+        host = host[1:-1]
+    if not separator or not host or not port.isdigit() or int(port) > 65535 or (":" in host and not _is_ipv6(host)):
+        raise ValueError(f"{text!r} is not a TCP address: write HOST:PORT, e.g. 127.0.0.1:5555 or [::1]:5555")
     return host, int(port)
 
 
 def describe_address(socket_path: Path | None, tcp_address: tuple[str, int] | None) -> str:
-    """Where a server listens, for people: ``unix socket /tmp/policy.sock`` or ``tcp 127.0.0.1:5555``."""
+    """Where a server listens, for people: ``unix socket /tmp/policy.sock``, ``tcp 127.0.0.1:5555``, ``tcp [::1]:80``."""
     if socket_path is not None:
         return f"unix socket {socket_path}"
     host, port = tcp_address
-    return f"tcp {host}:{port}"
+    return f"tcp [{host}]:{port}" if ":" in host else f"tcp {host}:{port}"
+
+
+def _is_ipv6(host: str) -> bool:
+    try:
+        return ipaddress.ip_address(host).version == 6
+    except ValueError:
+        return False
 
 
 def encode(kind: str, fields: dict[str, Any] | None = None, arrays: dict[str, np.ndarray] | None = None) -> bytes:
@@ -82,7 +103,7 @@ def encode(kind: str, fields: dict[str, Any] | None = None, arrays: dict[str, np
              for name, array in wire.items()]
     try:
         header = json.dumps({"v": PROTOCOL_VERSION, "type": kind, **fields, "arrays": specs}).encode()
-    except (TypeError, ValueError) as error:
+    except (TypeError, ValueError, RecursionError) as error:
         raise ProtocolError(f"the fields of a {kind!r} message are not JSON: {error}") from None
     _check_sizes(len(header), sum(array.nbytes for array in wire.values()))
     return b"".join([_LENGTH.pack(len(header)), header, *(array.tobytes() for array in wire.values())])
@@ -94,18 +115,34 @@ def send_message(sock: socket.socket, kind: str, fields: dict[str, Any] | None =
     sock.sendall(encode(kind, fields, arrays))
 
 
-def recv_message(sock: socket.socket, sender: str = "the peer", receiver: str = "this side") -> Message:
+def recv_message(sock: socket.socket, sender: str = "the peer", receiver: str = "this side",
+                 check_header: Callable[[dict[str, Any]], None] | None = None,
+                 message_timeout_s: float | None = None) -> Message:
     """Read exactly one message; ``sender``/``receiver`` name the two sides in a version error.
+
+    ``check_header`` sees the header (``type`` and fields) before a byte of the payload is read, and may
+    raise to refuse it: a server checks the token there, so an unauthenticated peer never gets it to read,
+    let alone hold, a payload. With ``message_timeout_s``, the whole message must arrive within that many
+    seconds of its first byte (``TimeoutError`` otherwise): a peer that trickles bytes holds nothing for
+    long. The wait for that first byte is the socket's own timeout, as always.
 
     Raises :class:`ConnectionClosed` if the peer hung up before a new message began, ``ConnectionError``
     if it hung up in the middle of one, :class:`ProtocolError` if the message breaks the protocol (the
     stream is then out of step: close the connection).
     """
-    start = _recv_exactly(sock, _LENGTH.size, between_messages=True)
-    (header_bytes,) = _LENGTH.unpack(start)
-    _check_sizes(header_bytes, 0)
-    header, specs, payload_bytes = _header_and_specs(_recv_exactly(sock, header_bytes), sender, receiver)
-    payload = _recv_exactly(sock, payload_bytes)
+    first = _recv_exactly(sock, 1, between_messages=True)
+    deadline = None if message_timeout_s is None else time.monotonic() + message_timeout_s
+    timeout = sock.gettimeout()
+    try:
+        (header_bytes,) = _LENGTH.unpack(first + _recv_exactly(sock, _LENGTH.size - 1, deadline=deadline))
+        _check_sizes(header_bytes, 0)
+        header, specs, payload_bytes = _header_and_specs(_recv_exactly(sock, header_bytes, deadline=deadline),
+                                                         sender, receiver)
+        if check_header is not None:
+            check_header(header)
+        payload = _recv_exactly(sock, payload_bytes, deadline=deadline)
+    finally:
+        sock.settimeout(timeout)
     return Message(kind=header.pop("type"), fields=header, arrays=_arrays(payload, specs))
 
 
@@ -154,18 +191,34 @@ def _check_sizes(header_bytes: int, payload_bytes: int) -> None:
                             "send smaller camera frames (resize them to what the policy expects)")
 
 
-def _recv_exactly(sock: socket.socket, n_bytes: int, between_messages: bool = False) -> bytearray:
-    """``n_bytes`` bytes, however the kernel splits them: one ``recv`` may return any part of a message."""
-    buffer = bytearray(n_bytes)
-    view, received = memoryview(buffer), 0
-    while received < n_bytes:
-        got = sock.recv_into(view[received:])
-        if got == 0:
-            if between_messages and received == 0:
+def _recv_exactly(sock: socket.socket, n_bytes: int, between_messages: bool = False,
+                  deadline: float | None = None) -> bytearray:
+    """``n_bytes`` bytes, however the kernel splits them: one ``recv`` may return any part of a message.
+
+    The buffer grows with what arrives (at most :data:`RECV_CHUNK_BYTES` a call), so a length that
+    promises more than the peer sends costs only what it sent. ``deadline`` (``time.monotonic()``):
+    all of them by then, or ``TimeoutError``.
+    """
+    buffer = bytearray()
+    while len(buffer) < n_bytes:
+        if deadline is not None:
+            _wait_at_most(sock, deadline, len(buffer), n_bytes)
+        chunk = sock.recv(min(n_bytes - len(buffer), RECV_CHUNK_BYTES))
+        if not chunk:
+            if between_messages and not buffer:
                 raise ConnectionClosed("the other side closed the connection")
-            raise ConnectionError(f"the connection closed in the middle of a message ({received} of {n_bytes} bytes)")
-        received += got
+            raise ConnectionError(f"the connection closed in the middle of a message ({len(buffer)} of {n_bytes} "
+                                  "bytes)")
+        buffer += chunk
     return buffer
+
+
+def _wait_at_most(sock: socket.socket, deadline: float, received: int, n_bytes: int) -> None:
+    """Let the next ``recv`` wait only until ``deadline``; past it, ``TimeoutError``."""
+    left = deadline - time.monotonic()
+    if left <= 0:
+        raise TimeoutError(f"the message did not arrive in time ({received} of {n_bytes} bytes of one part)")
+    sock.settimeout(left)
 
 
 def _header_and_specs(data: bytes | bytearray, sender: str,
@@ -184,9 +237,12 @@ def _parse_header(data: bytes | bytearray, sender: str, receiver: str) -> dict[s
     except (UnicodeDecodeError, json.JSONDecodeError) as error:
         raise ProtocolError(f"bad JSON in the message header ({error}): is the other side a course_lib.deploy "
                             f"peer? It starts {bytes(data[:40])!r}") from None
+    except RecursionError:  # "[[[[…" a few thousand deep: too deep for the parser, not a crash of the receiver
+        raise ProtocolError("the message header nests lists or objects too deeply to parse: a course_lib.deploy "
+                            f"header is flat. It starts {bytes(data[:40])!r}") from None
     if not isinstance(header, dict) or "v" not in header:
         raise ProtocolError("the header is not a course_lib.deploy message (no protocol version 'v'): "
-                            f"{str(header)[:80]}")
+                            f"{reprlib.repr(header)}")
     if header["v"] != PROTOCOL_VERSION:
         raise ProtocolError(f"{sender} speaks v{header['v']}, {receiver} v{PROTOCOL_VERSION}: upgrade the older "
                             "side so both run the same course_lib")
@@ -207,7 +263,7 @@ def _check_specs(specs: list[Any]) -> list[dict[str, Any]]:
 def _check_spec(spec: Any) -> dict[str, Any]:
     """One array's description, checked so that its bytes can only become exactly that array."""
     if not isinstance(spec, dict) or not {"name", "dtype", "shape", "nbytes"} <= spec.keys():
-        raise ProtocolError(f"an array description needs name, dtype, shape and nbytes, got {str(spec)[:80]}")
+        raise ProtocolError(f"an array description needs name, dtype, shape and nbytes, got {reprlib.repr(spec)}")
     name, dtype, shape, nbytes = spec["name"], spec["dtype"], spec["shape"], spec["nbytes"]
     if not isinstance(name, str):
         raise ProtocolError(f"an array's name must be a string, got {name!r}")
