@@ -298,6 +298,15 @@ def test_adapter_on_the_wrong_base_is_refused(tmp_path, tokenizer, model):
     assert load_adapter(build_base_model(CONFIG, tokenizer), tmp_path) is not None
 
 
+def test_an_adapter_refuses_a_base_that_differs_in_one_transformer_layer(tmp_path, tokenizer):
+    save_adapter(add_lora(build_base_model(CONFIG, tokenizer), LoraSettings()), tmp_path)
+    other = build_base_model(CONFIG, tokenizer)
+    with torch.no_grad():
+        other.model.language_model.layers[-1].mlp.down_proj.weight.mul_(1.5)  # embeddings and tower unchanged
+    with pytest.raises(ValueError, match="down_proj"):
+        load_adapter(other, tmp_path)
+
+
 def test_merged_lora_gives_identical_outputs(model, processor, tokenizers):
     peft_model = add_lora(model, LoraSettings(dropout=0.0))
     with torch.no_grad():

@@ -152,6 +152,22 @@ def test_lora_run_saves_an_adapter_with_the_base_tokenizers(pretrained, good_roo
         base_config.output_dir / "best" / "action_tokenizer.json").read_text()
 
 
+def test_a_lora_run_finds_its_base_after_the_checkout_moves(pretrained, good_root, cache_dir, tmp_path):
+    import shutil
+
+    from course_lib.vla.policy import VLAPolicy
+
+    base_config, _ = pretrained
+    checkout = tmp_path / "checkout"
+    shutil.copytree(base_config.output_dir / "best", checkout / "data" / "base")
+    config = tiny_config(checkout / "runs" / "lora", [good_root], cache_dir, regime="lora",
+                         base_dir=checkout / "data" / "base", steps=2, eval_every=2)
+    train_vla(config, progress=False)
+    checkout.rename(tmp_path / "moved")
+    policy = VLAPolicy.from_folder(tmp_path / "moved" / "runs" / "lora")
+    assert policy.chunk_size == config.chunk_size
+
+
 def test_full_fine_tuning_trains_everything_with_the_base_tokenizers(pretrained, good_root, cache_dir, tmp_path):
     base_config, _ = pretrained
     config = tiny_config(tmp_path / "full", [good_root], cache_dir, regime="full", base_dir=base_config.output_dir,

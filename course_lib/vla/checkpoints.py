@@ -9,6 +9,7 @@ validation loss) and ``last/`` (the latest evaluation, with the optimizer state 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -102,8 +103,7 @@ def save_model(folder: Path, config: VLATrainConfig, model_config: BaseModelConf
     run_info = {"regime": config.regime, "step": step, "chunk_size": config.chunk_size, "head": config.head,
                 "shows_state": config.state_dropout < 1,
                 "max_text_tokens": model_config.max_text_tokens, "image_size": model_config.image_size,
-                "camera": config.camera,
-                "base_dir": None if config.base_dir is None else str(resolve_run_folder(config.base_dir).resolve())}
+                "camera": config.camera, **base_location(config.base_dir, folder)}
     if config.regime == "lora":
         save_adapter(model, partial)
         save_tokenizers(partial, action_tok, state_tok)
@@ -118,6 +118,24 @@ def save_model(folder: Path, config: VLATrainConfig, model_config: BaseModelConf
         torch.save(training_state, partial / TRAINING_STATE_FILE)
     shutil.rmtree(folder, ignore_errors=True)
     partial.rename(folder)
+
+
+def base_location(base_dir: Path | None, folder: Path) -> dict:
+    """Where the base of a run saved in ``folder`` lies: its absolute path, and the path from ``folder``.
+
+    The relative path keeps a run working after the checkout (or the workspace with its bases) moves: a LoRA
+    run holds only the adapter, and without its base it is nothing.
+    """
+    if base_dir is None:
+        return {"base_dir": None}
+    base = resolve_run_folder(base_dir).resolve()
+    return {"base_dir": str(base), "base_dir_from_run": os.path.relpath(base, Path(folder).resolve())}
+
+
+def recorded_base(folder: Path, info: dict) -> Path | None:
+    """The base a run saved in ``folder`` was trained on: where it was, else where it is relative to the run."""
+    candidates = [info.get("base_dir"), info.get("base_dir_from_run") and Path(folder) / info["base_dir_from_run"]]
+    return next((Path(c) for c in candidates if c and Path(c).is_dir()), None)
 
 
 def default_settings(config: VLATrainConfig) -> dict:

@@ -33,9 +33,6 @@ TARGETS = {
     "all-linear": r".*language_model.*\.(q_proj|k_proj|v_proj|o_proj|gate_proj|up_proj|down_proj)",
 }
 FINGERPRINT_FILE = "base_fingerprint.json"
-FINGERPRINT_WEIGHTS = ("model.language_model.embed_tokens.weight",
-                       "model.vision_tower.vision_model.embeddings.patch_embedding.weight",  # SigLIP tower
-                       "model.vision_tower.timm_model.conv1.weight")  # ResNet tower
 CHECKSUM_RTOL = 1e-3  # tolerate a base loaded in another dtype (bf16) or device, not another base
 
 
@@ -72,17 +69,27 @@ def lora_report(peft_model: PeftModel) -> str:
 
 
 def base_fingerprint(model: torch.nn.Module) -> dict:
-    """Identify a base: sha256 of its architecture sizes plus sums of a few weights (cheap, dtype-tolerant)."""
+    """Identify a base: sha256 of its architecture sizes plus the sum of every weight tensor (dtype-tolerant).
+
+    Every tensor, not a few: two bases can share embeddings and differ in one transformer layer. Weights an 8- or
+    4-bit load has turned into integers are left out (their sums mean nothing); the norms, embeddings, vision tower
+    and output layer around them stay in full precision, so another base still shows.
+    """
     model = _unwrapped(model)
     sizes = _architecture(model)
-    state = dict(model.named_parameters())
-    checksums = {name: float(state[name].detach().double().sum()) for name in FINGERPRINT_WEIGHTS if name in state}
+    checksums = {_base_name(name): float(weight.detach().double().sum()) for name, weight in model.named_parameters()
+                 if weight.is_floating_point() and "lora_" not in name}
     return {
         "name": str(getattr(model.config, "_name_or_path", "") or "built in memory"),
         "architecture": sizes,
         "config_sha256": hashlib.sha256(json.dumps(sizes, sort_keys=True).encode()).hexdigest(),
         "weight_checksums": checksums,
     }
+
+
+def _base_name(name: str) -> str:
+    """A weight's name without PEFT's ``base_layer`` wrapper, so a base reads the same with or without adapters."""
+    return name.replace(".base_layer.", ".")
 
 
 def _unwrapped(model: torch.nn.Module) -> torch.nn.Module:
@@ -104,7 +111,7 @@ def _mismatch(saved: dict, given: dict) -> str | None:
         return f"architecture {saved['architecture']} vs {given['architecture']}"
     for name, value in saved["weight_checksums"].items():
         other = given["weight_checksums"].get(name)
-        if other is None or abs(other - value) > CHECKSUM_RTOL * max(abs(value), 1.0):
+        if other is not None and abs(other - value) > CHECKSUM_RTOL * max(abs(value), 1.0):
             return f"same architecture but different weights ({name} sums to {other} instead of {value})"
     return None
 

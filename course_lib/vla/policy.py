@@ -20,7 +20,7 @@ from pathlib import Path
 import numpy as np
 
 from course_lib.vla.data import resize_frames
-from course_lib.vla.checkpoints import RUN_FILE, resolve_run_folder
+from course_lib.vla.checkpoints import RUN_FILE, recorded_base, resolve_run_folder
 
 ADAPTER_CONFIG = "adapter_config.json"
 
@@ -64,12 +64,12 @@ class VLAPolicy:
         if (folder / ADAPTER_CONFIG).is_file():
             from course_lib.vla.lora import load_adapter, merge_lora
 
-            recorded = base_dir or info.get("base_dir")
-            if recorded is None or not Path(recorded).is_dir():
+            base = Path(base_dir) if base_dir else recorded_base(folder, info)
+            if base is None or not base.is_dir():
                 raise FileNotFoundError(
-                    f"The LoRA adapter in {folder} belongs to the base at {recorded}, which is not there. Pass "
-                    "base_dir= the pretrained base it was trained on.")
-            model, processor, _, _ = load_base(resolve_run_folder(Path(recorded)))
+                    f"The LoRA adapter in {folder} belongs to the base at {base_dir or info.get('base_dir')}, which is "
+                    "not there. Pass base_dir= the pretrained base it was trained on.")
+            model, processor, _, _ = load_base(resolve_run_folder(base))
             model = load_adapter(model, folder)
             if merge:
                 model = merge_lora(model)
