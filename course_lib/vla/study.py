@@ -44,6 +44,9 @@ class StudySizes:
     notebook_episodes: int
     """Episodes per evaluation in notebook 04b (a batch of 20 costs about as much as a few single ones)."""
     model: BaseModelConfig = field(default_factory=BaseModelConfig)
+    pretrain_head: str = "oft"
+    """How the base writes actions in pretraining: OpenVLA-OFT's parallel L1 head. Fine-tuning may keep it
+    (``oft``) or learn OpenVLA's action tokens on top (``lora``)."""
     pretrain_lr: float = 5e-4
     lora_lr: float = 1e-3
     scratch_lr: float = 5e-4
@@ -74,13 +77,13 @@ def run_dir(course: CourseConfig, name: str) -> Path:
 
 
 def vla_config(course: CourseConfig, regime: str, datasets: list[Path], output: str, steps: int, lr: float,
-               base_dir: Path | None = None, init_dir: Path | None = None):
+               base_dir: Path | None = None, init_dir: Path | None = None, head: str = "tokens"):
     from course_lib.vla.train import VLATrainConfig
 
     sizes = STUDY_SIZES[course.scale]
     return VLATrainConfig(output_dir=run_dir(course, output), regime=regime, dataset_roots=datasets,
                           base_dir=base_dir, init_dir=init_dir, model=sizes.model, steps=steps, lr=lr, threads=1,
-                          eval_every=sizes.eval_every, seed=course.seed)
+                          eval_every=sizes.eval_every, seed=course.seed, head=head)
 
 
 def vlm_config(course: CourseConfig):
@@ -118,7 +121,7 @@ def pretrain(course: CourseConfig, progress: bool = True):
         raise FileNotFoundError(f"no VLM stage at {init}: run `python -m course_lib.vla.study --only vlm` first "
                                 f"(COURSE_SCALE={course.scale}).")
     return train_vla(vla_config(course, "pretrain", [root], "vla_pretrain", sizes.pretrain_steps,
-                                sizes.pretrain_lr, init_dir=init), progress)
+                                sizes.pretrain_lr, init_dir=init, head=sizes.pretrain_head), progress)
 
 
 def ensure_base(course: CourseConfig, rebuild: bool = False, progress: bool = True) -> Path:
@@ -245,7 +248,8 @@ Measured success over seeded episodes (`python -m course_lib.vla.study --only ev
 
 
 FINETUNE_REGIMES = ("lora", "oft", "full", "scratch")
-"""``oft`` is LoRA with OpenVLA-OFT's parallel continuous head (:mod:`course_lib.vla.oft`) on the same base."""
+"""``lora`` is LoRA learning OpenVLA's action tokens on the base; ``oft`` is LoRA keeping the base's OpenVLA-OFT head
+(:mod:`course_lib.vla.oft`); ``full`` trains every weight and ``scratch`` a fresh model, both with that head."""
 
 
 def finetune(course: CourseConfig, demos: int, regime: str, progress: bool = True, base_dir: Path | None = None):
@@ -255,8 +259,6 @@ def finetune(course: CourseConfig, demos: int, regime: str, progress: bool = Tru
     ``base_dir`` defaults to the study's own pretraining run; the notebook passes the shipped base
     (its runs are then named ``vla_<regime>_shipped_n<demos>``).
     """
-    from dataclasses import replace
-
     from course_lib.vla.train import train_vla
 
     if regime not in FINETUNE_REGIMES:
@@ -266,11 +268,12 @@ def finetune(course: CourseConfig, demos: int, regime: str, progress: bool = Tru
     name = f"vla_{regime}_n{demos}" if base_dir is None else f"vla_{regime}_shipped_n{demos}"
     if regime == "scratch":
         return train_vla(vla_config(course, "scratch", [root], f"vla_scratch_n{demos}", sizes.scratch_steps,
-                                    sizes.scratch_lr), progress)
+                                    sizes.scratch_lr, head=sizes.pretrain_head), progress)
     config = vla_config(course, "full" if regime == "full" else "lora", [root], name, sizes.lora_steps,
                         sizes.scratch_lr if regime == "full" else sizes.lora_lr,
-                        base_dir=base_dir or run_dir(course, "vla_pretrain") / "best")
-    return train_vla(replace(config, head="oft") if regime == "oft" else config, progress)
+                        base_dir=base_dir or run_dir(course, "vla_pretrain") / "best",
+                        head="tokens" if regime == "lora" else sizes.pretrain_head)
+    return train_vla(config, progress)
 
 
 def train_act(course: CourseConfig, demos: int):

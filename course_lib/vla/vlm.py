@@ -52,8 +52,9 @@ class VLMStageConfig:
     grad_clip_norm: float = 1.0
     number_l1_weight: float = 5.0
     """Weight of :func:`course_lib.vla.losses.expected_bin_l1` beside the cross-entropy on number answers."""
-    seeing_weight: float = 1.0
-    """Weight of the tower's own localisation loss (:mod:`course_lib.vla.seeing`); 0 trains on answers only."""
+    seeing_weight: float = 10.0
+    """Weight of the tower's own localisation loss (:mod:`course_lib.vla.seeing`); 0 trains on answers only.
+    At 1 the answers' gradients drowned it: 100 mm at step 500, where the tower trained alone was at 60 mm."""
     scene_passes: int = 4
     """Times each rendered scene is used on average (with a ±4 px shift each time): 6000 steps of 32 at 4
     passes draw 48 shards, 48,000 different scenes."""
