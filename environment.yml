@@ -1,7 +1,7 @@
 # Conda environment for learners on macOS, Windows (WSL2 recommended) or any Linux with conda:
 #   conda env create -f environment.yml && conda activate so100-course
-# The pip pins repeat pyproject.toml's (a test keeps them identical); the last two lines install
-# the course library and its LeRobot plugin, in editable mode, from this checkout.
+# The pip pins repeat pyproject.toml's (a test keeps them identical); the last lines install the
+# course library and its LeRobot plugins, in editable mode, from this checkout.
 name: so100-course
 channels:
   - conda-forge
@@ -37,3 +37,4 @@ dependencies:
       - hypothesis==6.173.3
       - -e .
       - -e plugins/lerobot_robot_so100_sim
+      - -e plugins/lerobot_policy_course_vla

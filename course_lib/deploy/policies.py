@@ -98,14 +98,19 @@ class VLAChunkPolicy:
 
 
 def load_chunk_policy(kind: str, path: str | Path | None = None, delay_s: float = 0.0) -> ChunkPolicy:
-    """The policy to serve: ``act`` (any LeRobot checkpoint), ``vla`` (a VLA run folder) or ``dummy``."""
+    """The policy to serve: ``act`` (any LeRobot checkpoint), ``vla`` (a VLA run folder, or the folder its
+    ``course_lib.vla.lerobot_policy.export`` wrote) or ``dummy``."""
     if kind not in POLICY_KINDS:
         raise ValueError(f"unknown policy kind {kind!r}; kinds: {', '.join(POLICY_KINDS)}")
     if kind == "dummy":
         return DummyPolicy(delay_s=delay_s)
     if path is None:
         raise ValueError(f"the {kind!r} policy is loaded from a folder: pass its path (--policy PATH)")
-    return LeRobotChunkPolicy(path) if kind == "act" else VLAChunkPolicy(path)
+    if kind == "act":
+        return LeRobotChunkPolicy(path)
+    from course_lib.vla.lerobot_policy.configuration_course_vla import vla_model_folder
+
+    return VLAChunkPolicy(vla_model_folder(Path(path)))
 
 
 def lerobot_features(input_features: dict[str, Any]) -> Features:
