@@ -230,6 +230,24 @@ def test_too_long_instruction_and_wrong_image_size_raise(processor, tokenizers):
         build_batch(processor, state_tok, action_tok, np.zeros((1, 96, 128, 3), np.uint8), [INSTRUCTION], np.zeros((1, 6)))
 
 
+@pytest.mark.parametrize("bad, fix", [
+    (np.zeros((1, 32, 32, 3), np.float32), r"uint8 0-255"),
+    (np.zeros((1, 32, 32, 3), np.uint16), r"frames >> 8"),
+    (np.zeros((1, 32, 32), np.uint8), r"grayscale"),
+    (np.zeros((1, 3, 32, 32), np.uint8), r"transpose"),
+    (np.zeros((32, 32, 3), np.uint8), r"frames\[None\]"),
+    (np.full((1, 32, 32, 3), np.nan, np.float32), r"NaN"),
+])
+def test_each_malformed_frame_is_told_its_own_fix(processor, tokenizers, bad, fix):
+    from course_lib.vla.data import resize_frames
+    from course_lib.vla.prompt import pixel_values_from_frames
+
+    for convert in (lambda frames: resize_frames(frames, 32), lambda frames: pixel_values_from_frames(processor, frames)):
+        with pytest.raises(ValueError, match=fix) as error:
+            convert(bad)
+        assert "resize_frames." not in str(error.value)  # never sent to the function that refuses them too
+
+
 # --- decoding -------------------------------------------------------------------------------------------
 
 def test_cached_and_uncached_decoding_give_identical_tokens(model, processor, tokenizers):
@@ -372,3 +390,21 @@ def test_hub_unknown_unnorm_key_lists_the_choices():
 
     with pytest.raises(ValueError, match="bridge_orig"):
         hub.check_unnorm_key(FakeOpenVLA(), "so100")
+
+
+@pytest.mark.parametrize("load", ["load_base", "from_folder"])
+def test_a_hub_id_is_told_where_hub_models_load(load):
+    from course_lib.vla.base import load_base
+    from course_lib.vla.policy import VLAPolicy
+
+    loader = load_base if load == "load_base" else VLAPolicy.from_folder
+    with pytest.raises(FileNotFoundError, match="Hub id.*load_openvla") as error:
+        loader("openvla/openvla-7b")
+    assert "rebuild" not in str(error.value)
+
+
+def test_load_quantized_without_bits_points_at_full_precision(tmp_path):
+    from course_lib.vla.quantize import load_quantized
+
+    with pytest.raises(ValueError, match="load_base"):
+        load_quantized(tmp_path, None)

@@ -274,10 +274,25 @@ def config_of(model: PreTrainedModel) -> BaseModelConfig:
                            vision_heads=vision.num_attention_heads, **text_sizes)
 
 
+def looks_like_a_hub_id(folder: str | Path) -> bool:
+    """``"openvla/openvla-7b"``: an ``owner/name`` that is not a folder here."""
+    text = str(folder)
+    return not Path(text).exists() and text.count("/") == 1 and not text.startswith((".", "/", "~"))
+
+
+def missing_folder_error(folder: str | Path) -> FileNotFoundError:
+    """The error for a model folder that is not there: a hub id is told where hub models load, a path how to build it."""
+    if looks_like_a_hub_id(folder):
+        return FileNotFoundError(
+            f"{folder!s} is a Hugging Face Hub id, not a course model folder: the course's loaders read folders on disk. "
+            "Load hub models with course_lib.vla.hub.load_openvla (a GPU and the hub; notebook 04b, section 8).")
+    return FileNotFoundError(f"model folder {folder} does not exist; {REBUILD_HINT}.")
+
+
 def _require_files(folder: Path) -> None:
     required = ["config.json", "model.safetensors", "processor_config.json", COURSE_FILE]
     if not folder.is_dir():
-        raise FileNotFoundError(f"model folder {folder} does not exist; {REBUILD_HINT}.")
+        raise missing_folder_error(folder)
     missing = [name for name in required if not (folder / name).exists()]
     if missing:
         raise FileNotFoundError(f"model folder {folder} lacks {missing}; {REBUILD_HINT}.")

@@ -76,6 +76,33 @@ class VLAFrames:
 # ── Images ──────────────────────────────────────────────────────────────────────────────────
 
 
+def frame_problem(images: np.ndarray) -> str | None:
+    """What is wrong with a batch of camera frames, and how to fix it; None for ``(N, H, W, 3)`` uint8.
+
+    Each malformed kind gets its own fix: telling a learner with float or channels-first frames to
+    "resize" them would send them to a function that refuses them too.
+    """
+    images = np.asarray(images)
+    if np.issubdtype(images.dtype, np.floating) and not np.isfinite(images).all():
+        return "the frames hold NaN or inf pixels: the camera frame is broken; check the camera before acting on it."
+    if images.ndim == 3 and images.shape[-1] == 3:
+        return f"got one frame {images.shape}, not a batch: pass frames[None] (shape (1, H, W, 3))."
+    if images.ndim == 3 or (images.ndim == 4 and images.shape[-1] == 1):
+        return f"got grayscale frames {images.shape}: repeat them to 3 channels (np.repeat(frames[..., None], 3, -1))."
+    if images.ndim == 4 and images.shape[1] == 3 and images.shape[-1] != 3:
+        return f"got channels-first frames {images.shape}: transpose them to (N, H, W, 3) with frames.transpose(0, 2, 3, 1)."
+    if images.ndim != 4 or images.shape[-1] != 3:
+        return f"frames must be (N, H, W, 3), got shape {images.shape}."
+    if np.issubdtype(images.dtype, np.floating):
+        return ("got float frames: convert them to uint8 0-255, e.g. (frames * 255).round().astype(np.uint8) for "
+                "values in [0, 1].")
+    if images.dtype == np.uint16:
+        return "got 16-bit frames: scale them to 8 bits with (frames >> 8).astype(np.uint8)."
+    if images.dtype != np.uint8:
+        return f"frames must be uint8, got {images.dtype}: convert them with frames.astype(np.uint8) if they lie in 0-255."
+    return None
+
+
 def resize_frames(images: np.ndarray, size: int) -> np.ndarray:
     """Resize ``(N, H, W, 3)`` uint8 frames to ``(N, size, size, 3)`` uint8, antialiased.
 
@@ -87,8 +114,9 @@ def resize_frames(images: np.ndarray, size: int) -> np.ndarray:
     import torch
     import torch.nn.functional as F
 
-    if images.ndim != 4 or images.shape[-1] != 3 or images.dtype != np.uint8:
-        raise ValueError(f"resize_frames expects (N, H, W, 3) uint8 frames, got {images.shape} {images.dtype}.")
+    problem = frame_problem(images)
+    if problem:
+        raise ValueError(f"resize_frames: {problem}")
     if images.shape[1:3] == (size, size):
         return np.ascontiguousarray(images)
     resized = np.empty((len(images), size, size, 3), dtype=np.uint8)

@@ -56,9 +56,11 @@ class VLAPolicy:
         ``merge=True``, folded into the weights: same outputs, no adapter overhead per token.
         """
         from course_lib.vla.action_tokenizer import load_tokenizers
-        from course_lib.vla.base import load_base
+        from course_lib.vla.base import load_base, missing_folder_error
         from course_lib.vla.oft import load_head
 
+        if not Path(folder).is_dir():
+            raise missing_folder_error(folder)
         folder = resolve_run_folder(Path(folder))
         info = run_info(folder)
         if (folder / ADAPTER_CONFIG).is_file():

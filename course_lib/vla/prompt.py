@@ -22,6 +22,7 @@ import torch
 from transformers import LlavaProcessor
 
 from course_lib.vla.action_tokenizer import ActionTokenizer
+from course_lib.vla.data import frame_problem
 
 PROMPT_HEAD = "In: What action should the robot take to {instruction}?\nState: "
 PROMPT_TAIL = "\nOut:"
@@ -68,11 +69,12 @@ def pixel_values_from_frames(processor: LlavaProcessor, images: np.ndarray) -> t
     images = np.asarray(images)
     size = processor.image_processor.size
     expected = (size["height"], size["width"], 3)
-    if images.ndim != 4 or images.shape[1:] != expected or images.dtype != np.uint8:
-        raise ValueError(
-            f"images must be uint8 of shape (B, {expected[0]}, {expected[1]}, 3) but are {images.dtype} {images.shape}; "
-            "resize camera frames first with course_lib.vla.data.resize_frames."
-        )
+    problem = frame_problem(images)
+    if problem:
+        raise ValueError(problem)
+    if images.shape[1:] != expected:
+        raise ValueError(f"images must be (B, {expected[0]}, {expected[1]}, 3) but are {images.shape}; resize camera "
+                         "frames first with course_lib.vla.data.resize_frames.")
     processor_cfg = processor.image_processor
     mean = torch.tensor(processor_cfg.image_mean, dtype=torch.float32).view(1, 3, 1, 1)
     std = torch.tensor(processor_cfg.image_std, dtype=torch.float32).view(1, 3, 1, 1)

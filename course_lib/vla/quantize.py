@@ -40,6 +40,9 @@ def quantization_config(bits: int) -> BitsAndBytesConfig:
 
 def load_quantized(folder: str | Path, bits: int, device: str = "cpu") -> PreTrainedModel:
     """The model saved in ``folder`` (by ``save_base``) with its language model quantized to ``bits``."""
+    if bits not in (8, 4):
+        raise ValueError(f"load_quantized loads in 8 or 4 bits, got bits={bits!r}; for full precision use "
+                         "course_lib.vla.base.load_base(folder) instead.")
     if bits == 4:
         _check_4bit_widths(Path(folder))
     # 8-bit matmuls log "inputs will be cast from float32 to float16" on every call: true, expected, noisy
