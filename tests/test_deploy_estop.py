@@ -13,7 +13,8 @@ import pytest
 from course_lib.deploy.client import PolicyClient
 from course_lib.deploy.estop import BUTTON_REASON, EstopButton, stop_on_ctrl_c
 from course_lib.deploy.policies import DummyPolicy
-from course_lib.deploy.robot_client import SimRobot, run_episode
+from course_lib.deploy.robot_client import run_episode
+from course_lib.deploy.robots import SimRobot
 from course_lib.deploy.safety import SafetyFilter
 from course_lib.deploy.server import PolicyServer
 from course_lib.sim import task_for

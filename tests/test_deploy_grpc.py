@@ -20,7 +20,8 @@ from course_lib.deploy.client import ServerError, ServerUnavailable
 from course_lib.deploy.grpc_transport import METHOD_PATH, GrpcPolicyClient, GrpcPolicyServer
 from course_lib.deploy.policies import DummyPolicy, features_of
 from course_lib.deploy.protocol import MAX_MESSAGE_BYTES, ProtocolError, decode, encode
-from course_lib.deploy.robot_client import SimRobot, run_episode
+from course_lib.deploy.robot_client import run_episode
+from course_lib.deploy.robots import SimRobot
 from course_lib.sim import task_for
 
 INSTRUCTION = task_for("red")

@@ -22,9 +22,11 @@ import pytest
 from course_lib.deploy.client import InferResult, PolicyClient, ServerError
 from course_lib.deploy.episode_log import OUTCOMES_FILE, DeploymentLogger, episode_outcomes
 from course_lib.deploy.policies import DummyPolicy
-from course_lib.deploy.robot_client import LeRobotRobot, SimRobot, Trace, plot_timeline, run_episode
+from course_lib.deploy.robot_client import run_episode
+from course_lib.deploy.robots import LeRobotRobot, SimRobot
 from course_lib.deploy.safety import SafetyConfig, SafetyFilter
 from course_lib.deploy.server import PolicyServer
+from course_lib.deploy.trace import Trace, plot_timeline
 from course_lib.sim import task_for
 from course_lib.sim.units import FEATURE_NAMES, LOWER_LIMITS, UPPER_LIMITS
 

@@ -9,14 +9,8 @@ import numpy as np
 import pytest
 
 from course_lib.deploy.chunking import ChunkQueue, EmaSmoother
-from course_lib.deploy.safety import (
-    INTERVENTION_KINDS,
-    ForwardKinematics,
-    SafetyConfig,
-    SafetyFilter,
-    arm_contact_force,
-    scene_keep_out_boxes,
-)
+from course_lib.deploy.safety import INTERVENTION_KINDS, SafetyConfig, SafetyFilter
+from course_lib.deploy.workspace import ForwardKinematics, arm_contact_force, scene_keep_out_boxes
 from course_lib.sim.expert import ScriptedExpert
 from course_lib.sim.scene import HOME_POSE, SO100Sim
 from course_lib.sim.units import LOWER_LIMITS, UPPER_LIMITS

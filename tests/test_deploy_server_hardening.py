@@ -25,15 +25,16 @@ import grpc
 import numpy as np
 import pytest
 
-from course_lib.deploy import grpc_transport
-from course_lib.deploy import server as server_module
+from course_lib.deploy import admission, grpc_transport
 from course_lib.deploy.client import PolicyClient, ServerBusy, ServerError, ServerUnavailable, UntrustedServer
 from course_lib.deploy.grpc_transport import METHOD_PATH, GrpcPolicyClient, GrpcPolicyServer
+from course_lib.deploy.listening import MIN_TOKEN_CHARS
 from course_lib.deploy.policies import ANY_SIZE, DummyPolicy
 from course_lib.deploy.protocol import (
     ConnectionClosed, ProtocolError, decode, encode, recv_message, send_message,
 )
-from course_lib.deploy.server import MIN_TOKEN_CHARS, PolicyServer
+from course_lib.deploy.server import PolicyServer
+from course_lib.deploy.service import LOGGER_NAME
 
 INSTRUCTION = "pick the red cube and place it in the bin"
 TOKEN = "a-shared-token-of-31-characters"
@@ -138,7 +139,7 @@ def deep_json(depth: int = 30_000) -> bytes:
 
 
 def test_a_request_beyond_the_line_is_told_busy_at_once_and_the_line_is_answered(socket_path, monkeypatch):
-    monkeypatch.setattr(server_module, "MAX_WAITING", 1)
+    monkeypatch.setattr(admission, "MAX_WAITING", 1)
     policy = GatedPolicy()
     with PolicyServer(policy, socket_path=socket_path).start() as server:
         computing, computed = in_thread(lambda: infer_once(socket_path))
@@ -227,7 +228,7 @@ def test_a_full_connection_queue_is_busy_for_the_client_not_unreachable(socket_p
 
 
 def test_connections_beyond_the_limit_are_told_busy(socket_path, monkeypatch):
-    monkeypatch.setattr(server_module, "MAX_CONNECTIONS", 2)
+    monkeypatch.setattr(admission, "MAX_CONNECTIONS", 2)
     with PolicyServer(DummyPolicy(), socket_path=socket_path).start():
         held = [PolicyClient(socket_path, timeout_s=PATIENCE_S) for _ in range(2)]
         for client in held:
@@ -305,7 +306,7 @@ def test_a_message_that_announces_more_than_it_sends_costs_only_what_it_sent():
     ("MESSAGE_TIMEOUT_S", encode("health")[:6]),  # begins a message and never finishes it
 ])
 def test_a_silent_or_trickling_connection_is_closed(socket_path, monkeypatch, setting, sent):
-    monkeypatch.setattr(server_module, setting, 0.2)
+    monkeypatch.setattr(admission, setting, 0.2)
     with PolicyServer(DummyPolicy(), socket_path=socket_path).start():
         with unix_connection(socket_path) as connection:
             connection.sendall(sent)
@@ -313,7 +314,7 @@ def test_a_silent_or_trickling_connection_is_closed(socket_path, monkeypatch, se
 
 
 def test_a_quiet_connection_is_closed_and_the_client_reconnects_unseen(socket_path, monkeypatch):
-    monkeypatch.setattr(server_module, "IDLE_TIMEOUT_S", 0.2)
+    monkeypatch.setattr(admission, "IDLE_TIMEOUT_S", 0.2)
     with PolicyServer(DummyPolicy(), socket_path=socket_path).start() as server:
         with PolicyClient(socket_path, timeout_s=PATIENCE_S) as client:
             assert client.health()["status"] == "ok"
@@ -448,10 +449,10 @@ def test_an_empty_frame_is_refused_where_any_size_is_allowed(socket_path):
 
 
 def test_client_errors_are_logged_once_per_kind_without_tracebacks(socket_path, caplog, monkeypatch):
-    monkeypatch.setattr(server_module, "LOG_INTERVAL_S", 1e9)  # one interval, however slow the machine
+    monkeypatch.setattr(admission, "LOG_INTERVAL_S", 1e9)  # one interval, however slow the machine
     nan_state = {**observation(), "state": np.full(6, np.nan, np.float32)}
     wrong_size = observation((48, 64, 3))
-    with caplog.at_level(logging.WARNING, logger=server_module.__name__):
+    with caplog.at_level(logging.WARNING, logger=LOGGER_NAME):
         with PolicyServer(DummyPolicy(), socket_path=socket_path).start():
             with PolicyClient(socket_path, timeout_s=PATIENCE_S) as client:
                 for sent in [nan_state, wrong_size] * 40:
@@ -461,15 +462,15 @@ def test_client_errors_are_logged_once_per_kind_without_tracebacks(socket_path, 
                 for _ in range(40):
                     send_message(connection, "shutdown")
                     assert "unknown request type" in recv_message(connection).fields["message"]
-    lines = [record.getMessage() for record in caplog.records if record.name == server_module.__name__]
+    lines = [record.getMessage() for record in caplog.records if record.name == LOGGER_NAME]
     assert len(lines) == 3 and not any(record.exc_info for record in caplog.records)
     assert "'state' holds 6 NaN" in lines[0] and "'front' has shape (48, 64, 3)" in lines[1]
     assert "unknown request type 'shutdown'" in lines[2]
 
 
 def test_a_policy_that_keeps_raising_logs_its_traceback_once_not_each_time(socket_path, caplog, monkeypatch):
-    monkeypatch.setattr(server_module, "LOG_INTERVAL_S", 1e9)
-    with caplog.at_level(logging.WARNING, logger=server_module.__name__):
+    monkeypatch.setattr(admission, "LOG_INTERVAL_S", 1e9)
+    with caplog.at_level(logging.WARNING, logger=LOGGER_NAME):
         with PolicyServer(FailingPolicy(), socket_path=socket_path).start():
             with PolicyClient(socket_path, timeout_s=PATIENCE_S) as client:
                 for _ in range(30):

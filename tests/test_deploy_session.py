@@ -16,12 +16,13 @@ import numpy as np
 import pytest
 
 from course_lib.deploy.client import PolicyClient, ServerUnavailable
+from course_lib.deploy.fakes import OUT_OF_RANGE_VALUE, DirectClient, FaultyPolicy, SlowPolicy
 from course_lib.deploy.policies import DummyPolicy
-from course_lib.deploy.robot_client import SimRobot, run_episode
-from course_lib.deploy.session import (
-    OUT_OF_RANGE_VALUE, DirectClient, FaultyPolicy, ServerFailed, SlowPolicy, crash_and_restart,
-    default_socket_path, serving_in_process, start_server_process, timing_summary,
-)
+from course_lib.deploy.robot_client import run_episode
+from course_lib.deploy.robots import SimRobot
+from course_lib.deploy.server_process import ServerFailed, default_socket_path, start_server_process
+from course_lib.deploy.session import crash_and_restart, serving_in_process
+from course_lib.deploy.trace import timing_summary
 from course_lib.sim import task_for
 
 INSTRUCTION = task_for("red")

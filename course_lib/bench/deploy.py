@@ -91,9 +91,10 @@ import numpy as np
 from course_lib.deploy.client import PolicyClient, ServerBusy, ServerUnavailable
 from course_lib.deploy.grpc_transport import GrpcPolicyClient, GrpcPolicyServer
 from course_lib.deploy.policies import DummyPolicy, LeRobotChunkPolicy
-from course_lib.deploy.robot_client import SimRobot, run_episode
+from course_lib.deploy.robot_client import run_episode
+from course_lib.deploy.robots import SimRobot
 from course_lib.deploy.server import PolicyServer
-from course_lib.deploy.session import start_server_process
+from course_lib.deploy.server_process import start_server_process
 from course_lib.deploy.speedups import (
     act_cuda_graph_timing, act_int8_timing, lora_merge_timing, preallocated_inputs_timing, tiny_lora_vla,
 )

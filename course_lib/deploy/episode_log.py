@@ -115,7 +115,7 @@ class DeploymentLogger:
         self._episode.count(bool(counts.any()), hold)
 
     def on_tick(self, observation: dict[str, np.ndarray], tick: Any) -> None:
-        """:meth:`log` for a :class:`~course_lib.deploy.robot_client.Tick`: pass it as ``ControlLoop(on_tick=...)``."""
+        """:meth:`log` for a :class:`~course_lib.deploy.trace.Tick`: pass it as ``ControlLoop(on_tick=...)``."""
         self.log(observation, tick.action, tick.interventions, hold=tick.hold)
 
     def end_episode(self, success: bool) -> None:

@@ -17,9 +17,10 @@ no ``.proto`` file and no generated code: one method, ``so100.PolicyServer/Call`
 raw bytes, and the course's protocol (versioned in its header) is the schema.
 
 Everything else is the course's server, shared rather than copied: :class:`GrpcPolicyServer` answers
-with :class:`~course_lib.deploy.server.PolicyService` (the same token, feature and NaN checks, the same
+with :class:`~course_lib.deploy.service.PolicyService` (the same token, feature and NaN checks, the same
 ``error`` replies, the same "busy" when the model's queue is full), listens where
-:class:`~course_lib.deploy.server.PolicyServer` would (an owner-only Unix socket, or TCP with a token), and
+:class:`~course_lib.deploy.server.PolicyServer` would, under the same rules
+(:mod:`course_lib.deploy.listening`: an owner-only Unix socket, or TCP with a token), and
 :class:`GrpcPolicyClient` raises the same :class:`~course_lib.deploy.client.ServerError`,
 :class:`~course_lib.deploy.client.ServerUnavailable` and :class:`~course_lib.deploy.client.ServerBusy` as
 :class:`~course_lib.deploy.client.PolicyClient`, so :func:`~course_lib.deploy.robot_client.run_episode`
@@ -41,13 +42,14 @@ from typing import Self
 
 import grpc
 
+from course_lib.deploy.admission import IDLE_TIMEOUT_S
 from course_lib.deploy.client import PolicyClientBase, ServerBusy, ServerError, ServerUnavailable
+from course_lib.deploy.listening import (
+    PRIVATE_SOCKET_EXAMPLE, cannot_listen, prepare_socket_path, require_token_on_tcp, where_to_listen,
+)
 from course_lib.deploy.policies import ChunkPolicy
 from course_lib.deploy.protocol import MAX_MESSAGE_BYTES, Message, decode, describe_address
-from course_lib.deploy.server import (
-    IDLE_TIMEOUT_S, PRIVATE_SOCKET_EXAMPLE, PolicyService, cannot_listen, prepare_socket_path, require_token_on_tcp,
-    where_to_listen,
-)
+from course_lib.deploy.service import PolicyService
 
 SERVICE, METHOD = "so100.PolicyServer", "Call"
 METHOD_PATH = f"/{SERVICE}/{METHOD}"

@@ -51,11 +51,10 @@ from course_lib import cli
 from course_lib.deploy.chunking import AGGREGATIONS, ChunkQueue, EmaSmoother
 from course_lib.deploy.client import InferResult, PolicyClient
 # The control loop's own inference thread: requests that never block a tick, an outage said once.
-from course_lib.deploy.robot_client import (
-    DEFAULT_FPS, DEFAULT_REQUEST_WHEN_REMAINING, Observation, _InferenceThread, _raise_if_failed,
-)
+from course_lib.deploy.inference_thread import DEFAULT_REQUEST_WHEN_REMAINING, InferenceThread, raise_if_failed
+from course_lib.deploy.listening import TOKEN_ENVIRONMENT
+from course_lib.deploy.robots import DEFAULT_FPS, Observation
 from course_lib.deploy.safety import SafeAction, SafetyFilter
-from course_lib.deploy.server import TOKEN_ENVIRONMENT
 from course_lib.sim.units import MOTOR_NAMES, lerobot_to_sim, sim_to_lerobot
 
 IMAGE_ENCODINGS = ("rgb8", "bgr8")
@@ -167,7 +166,7 @@ class Ros2Bridge:
         self._received_s = {"image": -np.inf, "joints": -np.inf}
         self._hold: np.ndarray | None = None
         self._step = 0
-        self._inference = _InferenceThread(client, instruction, self._add_chunk, say)
+        self._inference = InferenceThread(client, instruction, self._add_chunk, say)
 
     @property
     def server_down(self) -> bool:
@@ -188,7 +187,7 @@ class Ros2Bridge:
 
         Publishing nothing before then leaves the arm where its own controller holds it.
         """
-        _raise_if_failed(self._inference)
+        raise_if_failed(self._inference)
         if self._frame is None or self._joints is None:
             return None
         if self._hold is None:
