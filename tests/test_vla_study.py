@@ -207,3 +207,13 @@ def test_the_shipped_vlm_stage_loads_and_its_record_backs_the_readme():
     best = next(entry for entry in progress["history"] if entry["step"] == progress["best_step"])
     assert best["where_mm_mean"] == progress["best_where_mm"] < best["average_answer_mm"]
     assert f"step {progress['best_step']} of" in (SHIPPED_VLM / "README.md").read_text()
+
+
+def test_runs_from_two_bases_get_two_names(tmp_path):
+    from course_lib.vla.study import base_tag
+
+    for name, weights in (("a", b"one base"), ("b", b"another base"), ("a_copy", b"one base")):
+        (tmp_path / name).mkdir()
+        (tmp_path / name / "model.safetensors").write_bytes(weights)
+    assert base_tag(tmp_path / "a") != base_tag(tmp_path / "b")
+    assert base_tag(tmp_path / "a") == base_tag(tmp_path / "a_copy") and len(base_tag(tmp_path / "a")) == 8

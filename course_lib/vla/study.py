@@ -257,15 +257,15 @@ def finetune(course: CourseConfig, demos: int, regime: str, progress: bool = Tru
     held-out demonstrations.
 
     ``base_dir`` defaults to the study's own pretraining run; the notebook passes the shipped base
-    (its runs are then named ``vla_<regime>_shipped_n<demos>``).
-    """
+    (its runs are then named ``vla_<regime>_base-<tag>_n<demos>``, the tag from the base's weights, so two bases'
+    runs never share a folder)."""
     from course_lib.vla.train import train_vla
 
     if regime not in FINETUNE_REGIMES:
         raise ValueError(f"unknown fine-tuning regime {regime!r}; choose one of {', '.join(FINETUNE_REGIMES)}")
     sizes = STUDY_SIZES[course.scale]
     root = finetuning_config(course, demos).root
-    name = f"vla_{regime}_n{demos}" if base_dir is None else f"vla_{regime}_shipped_n{demos}"
+    name = f"vla_{regime}_n{demos}" if base_dir is None else f"vla_{regime}_base-{base_tag(base_dir)}_n{demos}"
     if regime == "scratch":
         return train_vla(vla_config(course, "scratch", [root], f"vla_scratch_n{demos}", sizes.scratch_steps,
                                     sizes.scratch_lr, head=sizes.pretrain_head), progress)
@@ -274,6 +274,17 @@ def finetune(course: CourseConfig, demos: int, regime: str, progress: bool = Tru
                         base_dir=base_dir or run_dir(course, "vla_pretrain") / "best",
                         head="tokens" if regime == "lora" else sizes.pretrain_head)
     return train_vla(config, progress)
+
+
+def base_tag(base_dir: Path) -> str:
+    """Eight hex digits of the sha256 of a base's weights: which base a fine-tuning run started from."""
+    import hashlib
+
+    digest = hashlib.sha256()
+    with open(Path(base_dir) / "model.safetensors", "rb") as weights:
+        for block in iter(lambda: weights.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()[:8]
 
 
 def train_act(course: CourseConfig, demos: int):
