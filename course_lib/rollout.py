@@ -15,7 +15,7 @@ from __future__ import annotations
 
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import TYPE_CHECKING, Protocol
 
 import numpy as np
@@ -96,6 +96,8 @@ class EpisodeOutcome:
     """Simulated seconds until the cube rested in the bin; ``None`` on failure."""
     first_close: FirstClose | None = None
     """Where the grasp point was when the jaws first closed (``None``: they never did), success or not."""
+    state_clipped: int = 0
+    """Joint-state readings the policy had to clip to its training statistics (a pose it never saw), if it says."""
 
 
 def render_settings(policy, image_size: tuple[int, int] | None = None) -> tuple[tuple[int, int], tuple[str, ...]]:
@@ -183,6 +185,9 @@ def _run_batch(policy: BatchPolicy, envs: _Envs, scenes: list[Scene]) -> list[Ep
             if success or truncated:
                 done[i] = True
                 outcomes[i] = _outcome(scenes[i], bool(success), traces[i], env.sim.control_dt)
+    clipped = getattr(policy, "state_clipped", None)  # a VLA counts them; other policies do not tokenize the state
+    if clipped is not None:
+        outcomes = [replace(outcome, state_clipped=int(count)) for outcome, count in zip(outcomes, clipped)]
     return outcomes  # type: ignore[return-value]
 
 

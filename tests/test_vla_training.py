@@ -296,6 +296,26 @@ def test_policy_refills_only_the_environments_that_need_it(pretrained):
     assert (policy.generation_calls, policy.chunks_generated) == (2, 4)
 
 
+def test_a_state_outside_the_statistics_is_warned_once_per_episode_and_counted(pretrained, caplog):
+    from course_lib.sim.units import MOTOR_NAMES
+    from course_lib.vla.policy import JOINT_NAMES
+
+    assert JOINT_NAMES == MOTOR_NAMES
+    config, _ = pretrained
+    policy = VLAPolicy.from_folder(config.output_dir, n_action_steps=1)
+    policy.reset(2)
+    seen = observations(2)
+    seen["state"] = np.clip(seen["state"], policy.state_tok.low, policy.state_tok.high).astype(np.float32)
+    seen["state"][1, 0] = policy.state_tok.high[0] + 90  # a calibration 90 degrees off, on environment 1
+    tasks = ["pick the red cube and place it in the bin"] * 2
+    with caplog.at_level("WARNING", logger="course_lib.vla.policy"):
+        for _ in range(3):
+            policy.act(seen, tasks)
+    warnings = [r.getMessage() for r in caplog.records if "outside the training statistics" in r.getMessage()]
+    assert len(warnings) == 1 and "environment 1" in warnings[0] and "shoulder_pan" in warnings[0]
+    assert policy.state_clipped.tolist() == [0, 3]
+
+
 def test_lora_policy_merged_or_not_acts_the_same(pretrained, good_root, cache_dir, tmp_path):
     base_config, _ = pretrained
     config = tiny_config(tmp_path / "lora", [good_root], cache_dir, regime="lora", base_dir=base_config.output_dir,

@@ -13,6 +13,7 @@ the training cache, so the model sees the same pixels in the simulator as in its
 from __future__ import annotations
 
 import json
+import logging
 import time
 from collections import deque
 from pathlib import Path
@@ -23,6 +24,10 @@ from course_lib.vla.data import resize_frames
 from course_lib.vla.checkpoints import RUN_FILE, recorded_base, resolve_run_folder
 
 ADAPTER_CONFIG = "adapter_config.json"
+JOINT_NAMES = ("shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper")
+"""``course_lib.sim.units.MOTOR_NAMES`` without importing MuJoCo: a policy may serve a real arm."""
+
+log = logging.getLogger(__name__)
 
 
 class VLAPolicy:
@@ -87,6 +92,24 @@ class VLAPolicy:
     def reset(self, n_envs: int) -> None:
         """Empty every queue: call at the start of each batch of episodes."""
         self.queues = [deque() for _ in range(n_envs)]
+        self.state_clipped = np.zeros(n_envs, dtype=int)
+        """Per environment: joint-state values outside the training statistics, clipped before tokenizing."""
+
+    def note_clipped_states(self, envs: list[int], states: np.ndarray) -> None:
+        """Count state values outside [q01, q99], and warn once per episode: the model never saw such a pose.
+
+        The tokenizer clips them to the edge bin, so the model acts as if the arm stood at the edge: right
+        for a reading a hair outside, wrong for a far one (a calibration off by 90 degrees, say).
+        """
+        low, high = self.state_tok.low, self.state_tok.high
+        for env, state in zip(envs, states):
+            outside = (state < low) | (state > high)
+            if outside.any() and not self.state_clipped[env]:
+                joints = ", ".join(f"{JOINT_NAMES[j]} {state[j]:.1f} (trained on {low[j]:.1f} to {high[j]:.1f})"
+                                   for j in np.flatnonzero(outside))
+                log.warning("environment %d: joint state outside the training statistics, clipped: %s. Check the "
+                            "calibration if this is far outside.", env, joints)
+            self.state_clipped[env] += int(outside.sum())
 
     def act(self, observations: dict[str, np.ndarray], tasks: list[str],
             active: np.ndarray | None = None) -> np.ndarray:
@@ -105,6 +128,8 @@ class VLAPolicy:
         running = np.ones(len(states), dtype=bool) if active is None else np.asarray(active, dtype=bool)
         empty = [index for index, queue in enumerate(self.queues) if not queue and running[index]]
         if empty:
+            if self.shows_state:
+                self.note_clipped_states(empty, states[empty])
             chunks = self.generate(images[empty], [tasks[index] for index in empty], states[empty])
             for index, chunk in zip(empty, chunks):
                 self.queues[index].extend(chunk[:self.n_action_steps])
