@@ -3,6 +3,8 @@
 import json
 import os
 import random
+import select
+import termios
 import time
 from pathlib import Path
 
@@ -13,8 +15,17 @@ from lerobot.motors.feetech import FeetechMotorsBus
 from lerobot.robots.so_follower import SOFollower, SOFollowerRobotConfig
 from lerobot.teleoperators.so_leader import SOLeader, SOLeaderTeleopConfig
 
-from course_lib.sim.feetech import PtyPort, SimBus, SimServo, wait_longer_for_replies
-from course_lib.sim.feetech.pty_port import line_speed
+from course_lib.sim.feetech import (
+    REGISTERS,
+    FrameParser,
+    PtyPort,
+    SimBus,
+    SimServo,
+    encode_packet,
+    wait_longer_for_replies,
+)
+from course_lib.sim.feetech.protocol import INST_READ, Frame
+from course_lib.sim.feetech.pty_port import announce_reply_window, line_speed
 
 NAMES = ["shoulder_pan", "shoulder_lift", "elbow_flex", "wrist_flex", "wrist_roll", "gripper"]
 BODY = NAMES[:-1]
@@ -264,3 +275,108 @@ def test_a_pty_nobody_serves_times_out_as_missing_motors():
     finally:
         os.close(master)
         os.close(slave)
+
+
+# ----- late replies -------------------------------------------------------------------------------
+# LeRobot stops waiting for a reply after about 50 ms, and its driver takes the next well-formed reply
+# from the right motor as the answer to its next request: a reply sent after that would be read as
+# another register's value. These tests make the simulated servos late on purpose.
+CALIBRATED = {"Min_Position_Limit": 795, "Max_Position_Limit": 3299}  # a follower's elbow, as calibrated
+
+
+class LateBus(SimBus):
+    """Servos that answer the next packet only after ``late_by_s`` (a rig starved of CPU), or twice."""
+
+    def __init__(self, servos: list[SimServo]) -> None:
+        super().__init__(servos)
+        self.late_by_s = 0.0
+        self.answer_twice = False
+
+    def replies(self, data: bytes, baudrate: int | None = None) -> list[bytes]:
+        time.sleep(self.late_by_s)
+        self.late_by_s = 0.0
+        replies = super().replies(data, baudrate)
+        if self.answer_twice and replies:
+            self.answer_twice = False
+            replies[-1] *= 2  # the same status packet again: one left over in the host's input
+        return replies
+
+
+@pytest.fixture
+def late_port():
+    offsets = random_mount_offsets(0)
+    servos = [SimServo(i + 1, FakeShaft(), offset, dict(CALIBRATED)) for i, offset in enumerate(offsets)]
+    with PtyPort(LateBus(servos)) as port:
+        yield port
+
+
+def raw_read_packet(name: str, motor_id: int = 1) -> bytes:
+    return encode_packet(motor_id, INST_READ, bytes([REGISTERS[name].address, REGISTERS[name].size]))
+
+
+def frames_received(fd: int, wait_s: float) -> list[Frame]:
+    """Every status packet that reaches ``fd`` within ``wait_s``."""
+    received, deadline = b"", time.monotonic() + wait_s
+    while (left := deadline - time.monotonic()) > 0:
+        if select.select([fd], [], [], left)[0]:
+            received += os.read(fd, 4096)
+    return FrameParser().feed(received)
+
+
+@pytest.fixture
+def host_fd(late_port):
+    """The host's end of the port, opened as pyserial opens it (the port has made it raw), at the servos' speed."""
+    fd = os.open(late_port.path, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+    attributes = termios.tcgetattr(fd)
+    attributes[4] = attributes[5] = termios.B1000000
+    termios.tcsetattr(fd, termios.TCSANOW, attributes)
+    yield fd
+    os.close(fd)
+
+
+def value_of(frame: Frame) -> int:
+    return int.from_bytes(frame.params, "little")
+
+
+def test_a_reply_later_than_lerobots_wait_is_never_sent(late_port, host_fd):
+    late_port.bus.late_by_s = 0.3  # LeRobot (no window announced) waits 50 ms
+    os.write(host_fd, raw_read_packet("Min_Position_Limit"))
+    assert frames_received(host_fd, wait_s=1.0) == []
+    os.write(host_fd, raw_read_packet("Max_Position_Limit"))  # on time: answered
+    assert [value_of(frame) for frame in frames_received(host_fd, wait_s=1.0)] == [3299]
+
+
+def test_a_host_that_announces_a_longer_wait_gets_its_late_reply(late_port, host_fd):
+    announce_reply_window(host_fd, 2.0)
+    late_port.bus.late_by_s = 0.3
+    os.write(host_fd, raw_read_packet("Min_Position_Limit"))
+    assert [value_of(frame) for frame in frames_received(host_fd, wait_s=1.5)] == [795]
+
+
+def test_of_two_packets_that_came_together_only_the_last_is_answered(late_port, host_fd):
+    """A host that sent a second packet has stopped waiting for the first one's reply."""
+    announce_reply_window(host_fd, 2.0)  # so that a slow machine cannot make this reply late
+    os.write(host_fd, raw_read_packet("Min_Position_Limit") + raw_read_packet("Max_Position_Limit"))
+    assert [value_of(frame) for frame in frames_received(host_fd, wait_s=1.0)] == [3299]
+
+
+def test_lerobot_never_reads_a_late_reply_as_the_answer_to_its_next_request(late_port):
+    """The symptom: ``range_max`` read as the calibration's ``range_min``, the previous request's answer."""
+    bus = FeetechMotorsBus(late_port.path, arm_motors())  # LeRobot's own 50 ms wait
+    bus.connect(handshake=False)
+    late_port.bus.late_by_s = 0.5
+    with pytest.raises(ConnectionError, match="no status packet"):
+        bus.read("Min_Position_Limit", NAMES[0], normalize=False)
+    time.sleep(1.0)  # long after the late reply would have come
+    # Retries only for a reply dropped because this busy machine made it late, never a wrong one.
+    assert bus.read("Max_Position_Limit", NAMES[0], normalize=False, num_retry=5) == 3299
+    bus.disconnect(disable_torque=False)
+
+
+def test_a_reply_left_in_the_input_is_dropped_before_the_next_request(late_port):
+    bus = lerobot_bus(late_port.path)
+    bus.connect(handshake=False)
+    late_port.bus.answer_twice = True
+    assert bus.read("Min_Position_Limit", NAMES[0], normalize=False) == 795
+    assert bus.read("Max_Position_Limit", NAMES[0], normalize=False) == 3299  # not the copy of 795 left behind
+    bus.disconnect(disable_torque=False)

@@ -14,18 +14,29 @@ from course_lib.calibration import calibrate_with_scripted_hand
 from course_lib.datasets import load_local_dataset, validate_episodes
 from course_lib.run_course import run_notebook
 from course_lib.sim.rig import start_rig
+from course_lib.sim.rig.settings import load_factor, load_settings
 
 NOTEBOOKS = Path(__file__).resolve().parent.parent / "notebooks"
 
 
+CALIBRATION_TIMEOUT_S = 120.0  # on an idle machine: stretched by the load
+
+
 @pytest.fixture(scope="module")
 def calibrated_rig(tmp_path_factory):
-    """A rig in the workspace's default place (where its cameras look), both arms calibrated by
-    ``lerobot-calibrate``, the leader then driven by the scripted expert; and the workspace."""
+    """A rig in the workspace's default place (where its cameras look), started as the README starts it
+    (``--leader expert``), both arms calibrated by ``lerobot-calibrate``; and the workspace. The follower
+    is calibrated while the expert demonstrates; the leader, which the expert holds, with the hand."""
     workspace = tmp_path_factory.mktemp("workspace")
-    with start_rig(state_dir=workspace / "rig") as rig:
-        for kind, port, arm_id in (("robot", rig.follower_port, "follower"), ("teleop", rig.leader_port, "leader")):
-            calibrate_with_scripted_hand(kind, port, arm_id, rig.client, workspace / "calibration")
+    calibration_dir = workspace / "calibration"
+    with start_rig(state_dir=workspace / "rig", leader="expert") as rig:
+        calibrate_with_scripted_hand("robot", rig.follower_port, "follower", rig.client, calibration_dir,
+                                     timeout_s=CALIBRATION_TIMEOUT_S * load_factor())
+        rig.client.leader("hand")
+        calibrate_with_scripted_hand("teleop", rig.leader_port, "leader", rig.client, calibration_dir,
+                                     timeout_s=CALIBRATION_TIMEOUT_S * load_factor())
+        # The notebooks record a fresh rig's scenes, however many the expert laid out before the hand came.
+        rig.client.scene(seed=load_settings().scene_seed)
         rig.client.leader("expert")
         yield rig, workspace
 

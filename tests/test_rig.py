@@ -13,12 +13,16 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from lerobot.motors import Motor, MotorNormMode
+from lerobot.motors.feetech import FeetechMotorsBus
 
+from course_lib.sim.feetech import PtyPort, SimBus, SimServo
 from course_lib.sim.rig import RigClient, RigError, RigNotRunning, start_rig
 from course_lib.sim.rig.arms import FollowerArm, LeaderArm, mount_offsets, to_lerobot
 from course_lib.sim.rig.expert_leader import ExpertLeader, RigScene
+from course_lib.sim.rig.lerobot_ports import is_rig_port
 from course_lib.sim.rig.protocol import read_message, write_message
-from course_lib.sim.rig.settings import StateFolder, load_settings
+from course_lib.sim.rig.settings import StateFolder, load_factor, load_settings
 from course_lib.sim.scene import HOME_POSE, SO100Sim
 from course_lib.sim.units import JOINT_LIMITS, MOTOR_NAMES
 
@@ -151,6 +155,80 @@ def test_cues_are_ignored_while_the_hand_moves_the_leader(expert):
     expert.cue("reset")
     live_for(expert, 0.2)
     assert expert.scene.scenes == 1
+
+
+def test_a_hand_at_the_follower_keeps_the_self_running_expert_from_laying_out_a_new_scene(expert):
+    """lerobot-calibrate of the follower under `--leader expert`: a new scene would take the arm from the hand."""
+    follower = expert.scene.follower
+    live_for(expert, 1.0)
+    follower.move_by_hand({"elbow_flex": 0.0, "wrist_flex": 80.0})
+    live_for(expert, 8.0)  # the demo (6.6 s) and the pause are over: a new scene was due
+    assert expert.scene.scenes == 1
+    assert follower.truth() == pytest.approx(follower.truth() | {"elbow_flex": 0.0, "wrist_flex": 80.0})
+    follower.shafts[0].drive(0.0)  # a teleoperation connects: the follower's motors drive it
+    live_for(expert, 0.1)
+    assert expert.scene.scenes == 2
+
+
+# ----- LeRobot's driver on a rig's port -----------------------------------------------------------
+CALIBRATED = {"Min_Position_Limit": 795, "Max_Position_Limit": 3299}
+
+
+class EchoingBus(SimBus):
+    """Servos that answer the next packet twice when told: one reply is left over in the host's input,
+    as when a reply came after the host had given up and asked again."""
+
+    answer_twice = False
+
+    def replies(self, data: bytes, baudrate: int | None = None) -> list[bytes]:
+        replies = super().replies(data, baudrate)
+        if self.answer_twice and replies:
+            self.answer_twice, replies[-1] = False, replies[-1] * 2
+        return replies
+
+
+@pytest.fixture
+def rig_port(tmp_path):
+    """An arm's port as a rig serves it (a link in a state folder that holds rig.pid), with the leader's servos."""
+    state = StateFolder(tmp_path)
+    state.lock.write_text("1\n")
+    servos = [SimServo(i + 1, shaft, 2047, dict(CALIBRATED))
+              for i, shaft in enumerate(LeaderArm(threading.Lock(), 90.0).shafts)]
+    port = PtyPort(EchoingBus(servos), link=state.port_link("leader")).start()
+    yield port
+    port.stop()
+
+
+def plain_lerobot_bus(port: PtyPort) -> FeetechMotorsBus:
+    """LeRobot's bus as lerobot-teleoperate builds it, on the port's stable link."""
+    motors = {motor: Motor(i + 1, "sts3215", MotorNormMode.DEGREES) for i, motor in enumerate(MOTOR_NAMES)}
+    bus = FeetechMotorsBus(str(port.link), motors)
+    bus.connect(handshake=False)
+    return bus
+
+
+def test_a_rigs_ports_are_told_from_other_ports(rig_port, tmp_path):
+    assert is_rig_port(str(rig_port.link)) and not is_rig_port("/dev/ttyACM0")
+    (tmp_path / "elsewhere").symlink_to(rig_port.path)
+    assert not is_rig_port(str(tmp_path / "elsewhere"))  # not in a state folder, nor the workspace rig's
+
+
+def test_a_lerobot_bus_on_a_rig_port_drops_a_reply_left_in_its_input(rig_port):
+    bus = plain_lerobot_bus(rig_port)
+    rig_port.bus.answer_twice = True
+    assert bus.read("Min_Position_Limit", "elbow_flex", normalize=False, num_retry=3) == 795
+    assert bus.read("Max_Position_Limit", "elbow_flex", normalize=False, num_retry=3) == 3299  # not 795 again
+    bus.disconnect(disable_torque=False)
+
+
+def test_a_lerobot_bus_on_a_rig_that_stopped_says_so_down_to_its_last_error(rig_port):
+    """lerobot-teleoperate's loop fails, then its clean-up disconnects: both name the rig, not termios."""
+    bus = plain_lerobot_bus(rig_port)
+    rig_port.stop()  # as a killed rig: its pseudo-terminal hangs up
+    with pytest.raises(RigNotRunning, match="has stopped"):
+        bus.sync_read("Present_Position", num_retry=2)
+    with pytest.raises(RigNotRunning, match="start it with: python -m course_lib.sim.rig"):
+        bus.disconnect()
 
 
 # ----- protocol -----------------------------------------------------------------------------------
@@ -288,5 +366,5 @@ def test_a_camera_without_a_rig_says_how_to_start_one(tmp_path):
 
 def test_help_lists_the_options():
     result = subprocess.run([sys.executable, "-m", "course_lib.sim.rig", "--help"], capture_output=True, text=True,
-                            timeout=60)
+                            timeout=60 * load_factor())
     assert result.returncode == 0 and "--state-dir" in result.stdout and "--leader" in result.stdout

@@ -1,7 +1,8 @@
 """A killed ``lerobot-record`` and damaged parquet files: what survives, and what the course recovers.
 
-The kill is real: ``lerobot-record`` runs in a subprocess with the simulator and gets SIGKILL after
-its second episode is saved. The damaged files are made from the synthetic dataset of
+The kill is real: ``lerobot-record`` runs in a subprocess with the simulator and gets SIGKILL in the
+reset period after its third episode (so two are saved: it saves an episode after its reset), or in
+its first episode. The damaged files are made from the synthetic dataset of
 ``dataset_fixtures``: truncated at half, or overwritten with zeros.
 """
 
@@ -18,35 +19,36 @@ import pyarrow.parquet as pq
 import pytest
 
 from course_lib.datasets import DamagedDatasetError, load_local_dataset, parquet_problem
-from course_lib.salvage import salvage
+from course_lib.salvage import StillRecording, salvage
 from course_lib.salvage.thrift import ThriftReader, ThriftWriter
 
 DATA_FILE = "data/chunk-000/file-000.parquet"
 EPISODES_FILE = "meta/episodes/chunk-000/file-000.parquet"
 SAVED_BEFORE_KILL = 2
+RESET_CUE = "Reset the environment"
 
 
 def recorder_environment() -> dict:
     return os.environ | {"HF_HUB_OFFLINE": "1", "OMP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 
 
-def kill_lerobot_record(root: Path, after_episodes: int) -> str:
-    """Run the real recorder (tiny camera, 1 s episodes, a leader that holds still) and SIGKILL it
-    as soon as it announces the episode after ``after_episodes`` saved ones; return its log."""
+def kill_lerobot_record(root: Path, cue: str, times: int = 1) -> str:
+    """Run the real recorder (tiny camera, 1 s episodes and 2 s resets, a leader that holds still) and
+    SIGKILL it as soon as it has announced ``cue`` ``times`` times; return its log."""
     log = root.with_suffix(".log")
     command = [
         str(Path(sys.executable).with_name("lerobot-record")), "--robot.type=so100_sim",
         "--robot.cameras={front: {type: so100_sim_camera, width: 64, height: 48}}",
         "--teleop.type=so100_slider_leader", "--dataset.repo_id=local/killed", f"--dataset.root={root}",
         "--dataset.single_task=pick the red cube and place it in the bin", "--dataset.num_episodes=20",
-        "--dataset.episode_time_s=1", "--dataset.reset_time_s=0.3", "--dataset.push_to_hub=false",
+        "--dataset.episode_time_s=1", "--dataset.reset_time_s=2", "--dataset.push_to_hub=false",
         "--dataset.no_stamp=true", "--dataset.streaming_encoding=true", "--display_data=false",
         "--play_sounds=false",
     ]
     with log.open("w") as output:
         process = subprocess.Popen(command, stdout=output, stderr=subprocess.STDOUT, env=recorder_environment())
         deadline = time.monotonic() + 240
-        while f"Recording episode {after_episodes}" not in log.read_text():
+        while log.read_text().count(cue) < times:
             assert process.poll() is None, f"lerobot-record ended before the kill:\n{log.read_text()[-3000:]}"
             assert time.monotonic() < deadline, f"lerobot-record too slow:\n{log.read_text()[-3000:]}"
             time.sleep(0.05)
@@ -58,7 +60,7 @@ def kill_lerobot_record(root: Path, after_episodes: int) -> str:
 @pytest.fixture(scope="module")
 def killed_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("killed") / "dataset"
-    kill_lerobot_record(root, after_episodes=SAVED_BEFORE_KILL)
+    kill_lerobot_record(root, RESET_CUE, times=SAVED_BEFORE_KILL + 1)  # the episode just recorded is not saved yet
     return root
 
 
@@ -103,12 +105,31 @@ def test_the_kill_of_lerobot_record_is_salvaged_into_a_loadable_dataset(killed_r
     assert (kept / DATA_FILE).read_bytes() == original_data
 
 
+def test_a_kill_during_a_reset_loses_the_episode_just_recorded_and_salvage_says_so(killed_root, tmp_path):
+    log = killed_root.with_suffix(".log").read_text()
+    assert f"Recording episode {SAVED_BEFORE_KILL}" in log  # recorded in full, then killed in its reset
+    run = run_salvage(copy_of(killed_root, tmp_path))
+    assert f"Salvaged {SAVED_BEFORE_KILL} episodes" in run.stdout
+    assert "a kill during the reset loses the episode just recorded too" in run.stdout
+
+
+def test_a_kill_in_the_first_episode_says_nothing_was_saved_and_how_to_start_over(tmp_path):
+    root = tmp_path / "dataset"
+    kill_lerobot_record(root, "Recording episode 0")
+    run = run_salvage(root)
+    assert run.returncode == 1
+    assert "nothing was saved" in run.stdout and "tasks.parquet" not in run.stdout
+    assert f"rm -r '{root}'" in run.stdout and "FileExistsError" in run.stdout  # what lerobot-record says next
+    assert sorted(tmp_path.iterdir()) == [root, root.with_suffix(".log")]
+
+
 def test_a_kill_before_anything_is_recoverable_says_so_and_changes_nothing(killed_root, tmp_path):
     root = copy_of(killed_root, tmp_path)
     os.truncate(root / DATA_FILE, 100)  # not even the first episode's row group survives
     run = run_salvage(root)
     assert run.returncode == 1
     assert "Nothing can be salvaged" in run.stdout and "--resume=true" in run.stdout
+    assert f"mv '{root}' '{root}.broken'" in run.stdout  # lerobot-record refuses the folder as it is
     assert sorted(tmp_path.iterdir()) == [root]
 
 
@@ -173,6 +194,27 @@ def test_salvage_stops_at_the_first_episode_whose_video_is_cut(good_root, tmp_pa
     assert 0 < report.episodes < total
     assert any("video frames are missing" in line for line in report.findings)
     assert load_local_dataset(root).num_episodes == report.episodes
+
+
+def test_salvage_says_its_videos_are_encoded_again(good_root, tmp_path):
+    root = copy_of(good_root, tmp_path)
+    damage(root / DATA_FILE, "truncated")
+    assert "encoded again" in str(salvage(root))
+
+
+def test_salvage_refuses_a_folder_that_a_recorder_still_writes_into(good_root, tmp_path):
+    root = copy_of(good_root, tmp_path)
+    damage(root / DATA_FILE, "truncated")
+    hold_open = "import sys, time; f = open(sys.argv[1], 'ab'); print(flush=True); time.sleep(600)"
+    holder = subprocess.Popen([sys.executable, "-c", hold_open, str(root / DATA_FILE)], stdout=subprocess.PIPE)
+    try:
+        holder.stdout.readline()  # the file is open
+        with pytest.raises(StillRecording, match=f"pid {holder.pid}\\) has {DATA_FILE} open\\): stop the recorder"):
+            salvage(root)
+    finally:
+        holder.kill()
+        holder.wait()
+    assert sorted(tmp_path.iterdir()) == [root]  # untouched
 
 
 def test_salvage_leaves_a_dataset_that_loads_alone(good_root):

@@ -20,8 +20,8 @@ def main(argv: list[str]) -> int:
     try:
         report = salvage(args.root)
     except NothingToSalvage as error:
-        print(f"{error.report}\nNothing can be salvaged: {error}. The folder was left as it was. Record the "
-              f"episodes again.\n{AVOID_IT_NEXT_TIME}")
+        print(f"{error.report}\nNothing can be salvaged: {error}. The folder was left as it was.\n"
+              f"{error.how_to_start_over()}\n{AVOID_IT_NEXT_TIME}")
         return 1
     print(report)
     if report.salvaged:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 from collections.abc import Iterator
@@ -22,6 +23,13 @@ from lerobot.utils.utils import SuppressProgressBars
 from course_lib.datasets import load_local_dataset, parquet_problem
 from course_lib.salvage.parquet_footer import recover_row_groups
 
+VIDEO_NOTE = (
+    "The videos were decoded and encoded again by LeRobot's writer: the salvaged frames are close to the recorded "
+    "ones, not identical (about 40 dB PSNR, measured on the course's recordings); the original videos are kept "
+    "with the original files."
+)
+RECENT_S = 5.0  # where open files cannot be listed: a file changed this recently may still be being written
+
 AVOID_IT_NEXT_TIME = (
     "To lose less next time: record in several shorter `lerobot-record` sessions and append each "
     "with `--resume=true` (a session that ends normally, or by Ctrl-C, Esc or q, is finalized), or "
@@ -39,6 +47,7 @@ class SalvageReport:
     episodes: int = 0
     frames: int = 0
     moved_to: Path | None = None
+    has_video: bool = False
     findings: list[str] = field(default_factory=list)
 
     def __str__(self) -> str:
@@ -47,15 +56,33 @@ class SalvageReport:
             lines.append(f"Salvaged {self.episodes} episodes ({self.frames} frames) into a finalized dataset at "
                          f"{self.root}; the original files are kept at {self.moved_to}. Check it in notebook 03; "
                          f"append more with `lerobot-record ... --resume=true`.")
+            if self.has_video:
+                lines.append(VIDEO_NOTE)
         return "\n".join(lines)
 
 
 class NothingToSalvage(RuntimeError):
-    """Nothing could be recovered: the message says why, ``report`` what was found."""
+    """Nothing could be recovered: the message says why, ``report`` what was found, and
+    ``nothing_saved`` whether the recorder had saved nothing at all (then the folder holds nothing to lose)."""
 
-    def __init__(self, reason: str, report: SalvageReport):
+    def __init__(self, reason: str, report: SalvageReport, nothing_saved: bool = False):
         super().__init__(reason)
         self.report = report
+        self.nothing_saved = nothing_saved
+
+    def how_to_start_over(self) -> str:
+        """lerobot-record refuses a --dataset.root that exists, and cannot resume this one: what to do instead."""
+        root = self.report.root
+        clear = (f"delete the folder first: rm -r '{root}'" if self.nothing_saved
+                 else f"move the folder aside first (mv '{root}' '{root}.broken') or delete it")
+        return (f"lerobot-record refuses a --dataset.root that already exists (FileExistsError) and cannot resume this "
+                f"one: to record into {root} again, {clear}; or give lerobot-record another --dataset.root.")
+
+
+class StillRecording(ValueError):
+    """A program still writes into the dataset's folder: salvaging it now would take it from under the recorder.
+
+    A ``ValueError``, so the command line reports it in one line."""
 
 
 def read_or_recover(path: Path, schema: pa.Schema) -> tuple[pa.Table | None, str]:
@@ -128,18 +155,23 @@ def load_survivors(root: Path, report: SalvageReport) -> tuple[dict, pd.DataFram
     if any(ft["dtype"] == "image" for ft in info["features"].values()):
         raise NothingToSalvage("this dataset stores images inside the parquet files (--dataset.video=false), "
                                "which salvage does not handle", report)
+    report.findings.append(f"meta/info.json: {info['total_episodes']} episodes, {info['total_frames']} frames saved")
+    leftovers = [p.name for p in [Path(root, "images"), *Path(root).glob("tmp*")] if any(p.rglob("*.*"))]
+    if leftovers:
+        report.findings.append(
+            f"{', '.join(leftovers)}: frames of the last episode recorded, never saved; lost. lerobot-record saves an "
+            f"episode only after its reset period, so a kill during the reset loses the episode just recorded too")
+    if info["total_episodes"] == 0:
+        raise NothingToSalvage("lerobot-record was stopped before it saved its first episode, so nothing was saved",
+                               report, nothing_saved=True)
     if parquet_problem(Path(root, "meta/tasks.parquet"), read_all=True):
         raise NothingToSalvage("meta/tasks.parquet is missing or unreadable: the task of each frame is unknown",
                                report)
     tasks = pd.read_parquet(Path(root, "meta/tasks.parquet"))
-    report.findings.append(f"meta/info.json: {info['total_episodes']} episodes, {info['total_frames']} frames saved")
     report.findings.append(f"meta/tasks.parquet: {len(tasks)} task(s)")
     episodes_dir = Path(root, "meta/episodes")
     report.findings.append("meta/episodes: " + ("present (not needed: rebuilt from the data)" if episodes_dir.exists()
                                                   else "missing (written only by finalize), rebuilt from the data"))
-    leftovers = [p.name for p in [Path(root, "images"), *Path(root).glob("tmp*")] if any(p.rglob("*.*"))]
-    if leftovers:
-        report.findings.append(f"{', '.join(leftovers)}: frames of the episode in progress, never saved; lost")
     table = read_data(root, info["features"], report)
     if table is None or table.num_rows == 0:
         raise NothingToSalvage("no data file holds a complete episode (the recording stopped before its first "
@@ -173,6 +205,7 @@ def write_episodes(info: dict, tasks: pd.DataFrame, table: pa.Table, staging: Pa
     table = table.sort_by("index")
     features = {key: ft for key, ft in info["features"].items() if key not in DEFAULT_FEATURES}
     cameras = {key: video_frames(report.root, key) for key, ft in features.items() if ft["dtype"] == "video"}
+    report.has_video = bool(cameras)
     columns = {key: column(table, key, ft["shape"]) for key, ft in features.items() if ft["dtype"] != "video"}
     task_of = {int(index): task for task, index in tasks["task_index"].items()}
     frame_tasks = [task_of[int(index)] for index in column(table, "task_index", ())]
@@ -187,15 +220,56 @@ def write_episodes(info: dict, tasks: pd.DataFrame, table: pa.Table, staging: Pa
     dataset.finalize()
 
 
+def writers(root: Path) -> list[str]:
+    """Other processes with a file in ``root`` open (Linux's ``/proc``), as ``name (pid N) has FILE open``.
+
+    A recorder keeps its data file open for its whole session, reset periods included. Where open
+    files cannot be listed, a file changed in the last :data:`RECENT_S` seconds counts instead.
+    """
+    if not Path("/proc/self/fd").is_dir():
+        return _recently_changed(root)
+    return [f"{_command_name(fd_dir.parent)} (pid {fd_dir.parent.name}) has {path.relative_to(root)} open"
+            for fd_dir in Path("/proc").glob("[0-9]*/fd") if fd_dir.parent.name != str(os.getpid())
+            if (path := _first_open_file(fd_dir, root)) is not None]
+
+
+def _first_open_file(fd_dir: Path, root: Path) -> Path | None:
+    try:
+        for fd in fd_dir.iterdir():
+            if (target := Path(os.readlink(fd))).is_relative_to(root):
+                return target
+    except OSError:  # another user's process, or one that has just ended
+        return None
+    return None
+
+
+def _command_name(process: Path) -> str:
+    """``lerobot-record`` for LeRobot's commands (they run as ``python .../lerobot-record``), else the program."""
+    try:
+        arguments = process.joinpath("cmdline").read_bytes().decode(errors="replace").split("\0")
+    except OSError:
+        return "a process"
+    return next((Path(argument).name for argument in arguments if "lerobot-" in argument), Path(arguments[0]).name)
+
+
+def _recently_changed(root: Path) -> list[str]:
+    ages = {path: time.time() - path.stat().st_mtime for path in root.rglob("*")}
+    return [f"{path.relative_to(root)} changed {age:.0f} s ago" for path, age in ages.items() if age < RECENT_S][:1]
+
+
 def salvage(root: Path) -> SalvageReport:
     """Rebuild a loadable dataset at ``root`` from what survived; keep the original aside.
 
-    Raises :class:`NothingToSalvage` (leaving ``root`` untouched) when no episode can be kept.
+    Raises :class:`NothingToSalvage` (leaving ``root`` untouched) when no episode can be kept, and
+    :class:`StillRecording` while a recorder still writes into ``root``.
     """
     root = Path(root).resolve()
     report = SalvageReport(root)
     if not root.is_dir():
         raise NothingToSalvage("there is no such folder", report)
+    if busy := writers(root):
+        raise StillRecording(f"{root} is still being written ({busy[0]}): stop the recorder first (Ctrl-C, Esc "
+                             f"or q end lerobot-record properly, and the dataset then needs no salvage)")
     try:
         load_local_dataset(root)
         report.findings.append("it loads as it is: nothing to salvage")

@@ -134,13 +134,21 @@ class SimBus:
         ``baudrate`` is the line's speed: a servo set to another speed hears only noise and stays
         silent, as on hardware. ``None`` skips that check.
         """
+        return b"".join(self.replies(data, baudrate))
+
+    def replies(self, data: bytes, baudrate: int | None = None) -> list[bytes]:
+        """Like :meth:`handle`, but the replies to each packet completed by ``data`` apart, in order.
+
+        A port that knows its host waits for one reply at a time answers only the last packet
+        (``PtyPort``); every packet is still carried out, as on a wire.
+        """
         with self._lock:
             listening = [
                 servo
                 for servo in self.servos
                 if not servo.unplugged and baudrate in (None, servo.baudrate)
             ]
-            replies = b"".join(self._dispatch(frame, listening) for frame in self._parser.feed(data))
+            replies = [self._dispatch(frame, listening) for frame in self._parser.feed(data)]
             self._report_flash_writes()
         return replies
 

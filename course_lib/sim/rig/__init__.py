@@ -9,10 +9,16 @@ and ``lerobot-record`` then run unchanged, with ``--robot.type=so100_follower``.
 Modules: ``arms`` (the servos' shafts over the simulation), ``expert_leader`` (a scripted person
 at the leader arm), ``server`` and ``control`` (the rig process and its control socket),
 ``protocol`` (the socket's JSON lines), ``settings`` (``data/rig.json``, the state folder),
-``client`` (:class:`RigClient`, :func:`start_rig`), ``camera`` (the LeRobot camera plugin).
+``client`` (:class:`RigClient`, :func:`start_rig`), ``camera`` (the LeRobot camera plugin),
+``lerobot_ports`` (what LeRobot's Feetech driver needs on a rig's ports, installed on import: any
+process that imports this package may drive a rig with LeRobot, and LeRobot's commands import it
+through the camera plugin).
 """
 
+from course_lib.sim.rig import lerobot_ports
 from course_lib.sim.rig.client import RigClient, RigError, RigNotRunning, RigProcess, start_rig
+
+lerobot_ports.install()
 
 __all__ = ["RigCamera", "RigCameraConfig", "RigClient", "RigError", "RigNotRunning", "RigProcess", "start_rig"]
 

@@ -9,7 +9,9 @@ gripper's is the jaw opening, 0 to 90 degrees. Only the gripper differs from LeR
 (0 to 100), so :func:`to_shaft_deg` and :func:`to_lerobot` convert at the edges.
 
 A joint whose torque is off is *held by a hand*: it stays where it is, or moves towards a target
-the hand was given, at the hand's speed. The follower's hand is kinematic (its angle is written
+the hand was given, at the hand's speed. An arm the hand has moved is :attr:`Arm.in_hand` until its
+motors drive it again: someone is at it (calibrating it, most likely), and the scripted expert
+leaves its scene alone meanwhile. The follower's hand is kinematic (its angle is written
 at every physics step, velocity zero) rather than a weak actuator, because calibration records
 each joint's extremes: an actuator fighting gravity would stop short, differently at each end.
 
@@ -89,6 +91,7 @@ class Arm:
         self.goal_deg = self.angles_deg()
         self.hand_target_deg = self.angles_deg()
         self.hand_speed = np.full(len(MOTOR_NAMES), hand_speed_deg_s)
+        self.in_hand = False  # the hand moved it since its motors last drove it
         self.shafts = [JointShaft(self, index) for index in range(len(MOTOR_NAMES))]
 
     def angles_deg(self) -> np.ndarray:
@@ -103,6 +106,7 @@ class Arm:
                 self.hand_target_deg[index] = self.angles_deg()[index]  # the hand takes it where it is
             return
         self.torque_on[index] = True
+        self.in_hand = False
         self.goal_deg[index] = np.clip(goal_deg, SHAFT_LOWER_DEG[index], SHAFT_UPPER_DEG[index])
 
     def truth(self) -> dict[str, float]:
@@ -126,6 +130,7 @@ class Arm:
         pose[indices] = [targets[MOTOR_NAMES[i]] for i in indices]
         self.hand_target_deg[indices] = to_shaft_deg(pose)[indices]
         self.hand_speed[indices] = speed_deg_s or self.default_hand_speed
+        self.in_hand = True
 
     def _index(self, motor: str) -> int:
         if motor not in MOTOR_NAMES:

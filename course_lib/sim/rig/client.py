@@ -21,7 +21,7 @@ import numpy as np
 
 from course_lib.scheduling import normal_priority
 from course_lib.sim.rig.protocol import read_message, write_message
-from course_lib.sim.rig.settings import START_HINT, StateFolder, load_settings
+from course_lib.sim.rig.settings import START_HINT, StateFolder, load_factor, load_settings
 
 LOG_TAIL_LINES = 30  # of the rig's output, shown when it fails to start
 
@@ -35,7 +35,11 @@ class RigNotRunning(ConnectionError):
 
 
 class RigClient:
-    """Requests to the rig of one state folder, over its control socket; safe to share between threads."""
+    """Requests to the rig of one state folder, over its control socket; safe to share between threads.
+
+    Every wait here is given for an idle machine and stretched by the load measured when it begins
+    (:func:`~course_lib.sim.rig.settings.load_factor`).
+    """
 
     def __init__(self, state_dir: Path | str | None = None, timeout_s: float = 10.0):
         self.state = StateFolder.resolve(state_dir)
@@ -64,7 +68,7 @@ class RigClient:
 
     def _connect(self):
         connection = socket.socket(socket.AF_UNIX, socket.SOCK_STREAM)
-        connection.settimeout(self.timeout_s)
+        connection.settimeout(self.timeout_s * load_factor())
         try:
             connection.connect(str(self.state.socket))
         except (FileNotFoundError, ConnectionRefusedError) as error:
@@ -96,13 +100,14 @@ class RigClient:
                      speed_deg_s: float | None = None, tolerance: float = 1e-3) -> dict[str, float]:
         """Move joints by hand and wait until they are there; return the arm's truth then."""
         self.hand(arm, targets, speed_deg_s)
+        timeout_s *= load_factor()
         deadline = time.monotonic() + timeout_s
         while True:
             truth = self.truth(arm)
             if all(abs(truth[motor] - value) <= tolerance for motor, value in targets.items()):
                 return truth
             if time.monotonic() > deadline:
-                raise TimeoutError(f"{arm} did not reach {targets} within {timeout_s} s; it is at {truth}")
+                raise TimeoutError(f"{arm} did not reach {targets} within {timeout_s:.0f} s; it is at {truth}")
             time.sleep(0.02)
 
     def frame(self, camera: str = "front", width: int | None = None, height: int | None = None) -> np.ndarray:
@@ -146,7 +151,10 @@ class RigProcess:
         self.leader_port = str(state.port_link("leader"))
 
     def wait_ready(self, timeout_s: float) -> None:
-        """Wait until the rig answers; fail with the end of its output if it exits or takes too long."""
+        """Wait until the rig answers; fail with the end of its output if it exits or takes too long.
+
+        ``timeout_s`` is for an idle machine: the wait is stretched by the load."""
+        timeout_s *= load_factor()
         deadline = time.monotonic() + timeout_s
         while True:
             if self.process.poll() is not None:
@@ -158,7 +166,7 @@ class RigProcess:
                 pass
             if time.monotonic() > deadline:
                 self.stop()
-                raise TimeoutError(f"the rig did not start within {timeout_s} s:\n{self.log_tail()}")
+                raise TimeoutError(f"the rig did not start within {timeout_s:.0f} s:\n{self.log_tail()}")
             time.sleep(0.1)
 
     def log_tail(self) -> str:
@@ -166,14 +174,15 @@ class RigProcess:
         return "\n".join(lines[-LOG_TAIL_LINES:])
 
     def stop(self, timeout_s: float = 10.0) -> None:
-        """Ask the rig to shut down (it saves its state); terminate it if it does not."""
+        """Ask the rig to shut down (it saves its state); terminate it if it does not within ``timeout_s``
+        (stretched by the load)."""
         if self.process.poll() is None:
             try:
                 self.client.shutdown()
             except (RigError, RigNotRunning):
                 self.process.terminate()
             try:
-                self.process.wait(timeout_s)
+                self.process.wait(timeout_s * load_factor())
             except subprocess.TimeoutExpired:
                 self.process.kill()
                 self.process.wait()

@@ -6,6 +6,9 @@ the rig's camera plugin forwards as *cues*: ``reset`` lays out a new scene and b
 home, ``episode`` plans one pick-and-place from the scene as it is and plays it on the leader,
 command by command at the control rate of simulated time. ``lerobot-teleoperate`` announces
 nothing; until a first cue arrives the expert loops by itself: demo, short pause, new scene, demo.
+A new scene puts the follower home, so the loop waits before laying one out while a hand holds the
+follower (``lerobot-calibrate`` with the scripted hand): it goes on once the follower's motors
+drive it again, i.e. when a teleoperation connects.
 
 The follower copies the leader only through LeRobot (teleoperate or record), exactly as on
 hardware: the expert never touches the follower's motors.
@@ -103,6 +106,7 @@ class ExpertLeader:
         """The oldest pending cue, or, before any cue ever came, the next step of the self-running loop.
 
         An episode in a scene a demo already used starts with a new scene: its cube may be in the bin.
+        The loop lays out no new scene under a hand at the follower: it would pull the arm out of it.
         """
         if self._pending:
             cue = self._pending.pop(0)
@@ -112,7 +116,7 @@ class ExpertLeader:
             return []
         if self._plan is None:
             return ["episode"]
-        if self._now_s() >= self._plan_end_s + self.pause_s:
+        if self._now_s() >= self._plan_end_s + self.pause_s and not self.scene.follower.in_hand:
             return ["reset", "episode"]
         return []
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import fcntl
 import json
+import os
 from dataclasses import dataclass, fields
 from pathlib import Path
 
@@ -18,6 +19,16 @@ SETTINGS_PATH = DATA_DIR / "rig.json"
 ARMS: tuple[str, ...] = ("follower", "leader")
 LEADER_MODES: tuple[str, ...] = ("hand", "expert")  # who moves the leader arm
 START_HINT = "start it with: python -m course_lib.sim.rig"
+
+
+def load_factor() -> float:
+    """How many times slower than an idle machine this one is now: runnable processes per core, at least 1.
+
+    The rig runs in real time and its waits (a servo reply, a hand's move, a start) are sized for a
+    laptop with nothing else to do; each is stretched by this factor, measured when the wait begins,
+    so that two busy programs beside the course slow it down instead of breaking it.
+    """
+    return max(1.0, os.getloadavg()[0] / (os.cpu_count() or 1))
 
 
 @dataclass(frozen=True)
