@@ -25,6 +25,8 @@ from course_lib.evaluate import DEFAULT_START_SEED, EvalResult, wilson_interval
 from course_lib.evaluate.failures import FirstClose, GroundTruth, classify_failure, first_close, tilt
 
 if TYPE_CHECKING:
+    from pathlib import Path
+
     from course_lib.sim.look import Look
 
 
@@ -242,11 +244,11 @@ class LeRobotBatchPolicy:
     """A LeRobot policy checkpoint (ACT, Diffusion, …) behind :class:`BatchPolicy`, with its own processors."""
 
     def __init__(self, checkpoint, device: str = "cpu", n_action_steps: int | None = None,
-                 temporal_ensemble: float | None = None):
+                 temporal_ensemble: float | None = None, base_dir: Path | None = None):
         from course_lib.evaluate import load_policy
 
         self.policy, self.preprocessor, self.postprocessor = load_policy(checkpoint, device, n_action_steps,
-                                                                         temporal_ensemble)
+                                                                         temporal_ensemble, base_dir)
         self.image_keys = [k for k in self.policy.config.input_features if k.startswith("observation.images.")]
         self.cameras = tuple(key.removeprefix("observation.images.") for key in self.image_keys) or ("front",)
         shapes = [self.policy.config.input_features[key].shape for key in self.image_keys]

@@ -38,3 +38,13 @@ def test_environment_yml_uses_python_312_and_ffmpeg():
 
 def test_python_version_file_selects_312():
     assert (ROOT / ".python-version").read_text().strip() == "3.12"
+
+
+def test_the_openvla_environment_runs_the_python_pyproject_requires():
+    """notebook 04b's OpenVLA-7B path installs the course there (``pip install --no-deps -e .``)."""
+    from packaging.specifiers import SpecifierSet
+
+    requires = SpecifierSet(tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["requires-python"])
+    dependencies = yaml.safe_load((ROOT / "environment-openvla.yml").read_text())["dependencies"]
+    python = next(item.removeprefix("python=") for item in dependencies if str(item).startswith("python="))
+    assert f"{python}.0" in requires, f"environment-openvla.yml has python={python}; pyproject needs {requires}"

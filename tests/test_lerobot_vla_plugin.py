@@ -53,6 +53,12 @@ def test_lerobot_eval_runs_the_exported_run_to_its_report(run, tmp_path):
     assert "Overall Aggregated Metrics" in output and (tmp_path / "eval/eval_info.json").is_file()
 
 
+def test_the_printed_lerobot_eval_writes_into_the_workspace(run, tmp_path, monkeypatch):
+    monkeypatch.setenv("COURSE_WORKSPACE", str(tmp_path / "workspace"))
+    command = next(line for line in export.usage(run).splitlines() if "lerobot-eval" in line)
+    assert f"--output_dir={tmp_path / 'workspace' / 'eval'}" in command
+
+
 def test_lerobot_rollout_drives_the_simulated_arm(run, tmp_path):
     output = lerobot_cli("lerobot-rollout", "--strategy.type=base", f"--policy.path={run}", "--robot.type=so100_sim",
                          "--robot.cameras={front: {type: so100_sim_camera, width: 128, height: 96}}", f"--task={TASK}",

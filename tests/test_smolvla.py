@@ -180,6 +180,51 @@ def test_a_shipped_base_installs_as_an_ordinary_checkpoint(base_model, tmp_path,
     assert policy.config.vlm_model_name == str(SHIPPED_BACKBONE)
 
 
+def test_an_installed_base_names_the_backbone_where_the_checkout_is_now(base_model, tmp_path, monkeypatch):
+    """After `mv` of the checkout, installing again points the workspace copy at the moved backbone."""
+    from course_lib.config import load_config
+    from course_lib.smolvla import study
+
+    shipped = shutil.copytree(base_model, tmp_path / "shipped")
+    study.replace_in_json_files(shipped, str(SHIPPED_BACKBONE), study.BACKBONE_PLACEHOLDER)
+    monkeypatch.setenv("COURSE_WORKSPACE", str(tmp_path / "workspace"))
+    installed = study.install_base(load_config(), source=shipped)
+    study.replace_in_json_files(installed, str(SHIPPED_BACKBONE), "/old/path/data/smolvlm_tiny")  # the old place
+    study.install_base(load_config(), source=shipped)
+    for name in ("config.json", "policy_preprocessor.json"):
+        assert "/old/path" not in (installed / name).read_text() and str(SHIPPED_BACKBONE) in (installed / name).read_text()
+
+
+@pytest.mark.parametrize("recorded", ["<course data>/smolvlm_tiny", "/old/path/data/smolvlm_tiny"])
+def test_a_smolvla_folder_loads_with_the_placeholder_or_a_moved_backbone(base_model, tmp_path, recorded):
+    from course_lib.smolvla import study
+
+    folder = shutil.copytree(base_model, tmp_path / "base")
+    study.replace_in_json_files(folder, str(SHIPPED_BACKBONE), recorded)
+    policy, preprocessor, _ = load_policy(folder)
+    assert policy.config.vlm_model_name == str(SHIPPED_BACKBONE)
+    assert preprocessor(observation_batch(["pick the red cube and place it in the bin"]))  # the tokenizer loaded
+
+
+def test_a_lora_checkpoint_whose_base_moved_loads_with_base_dir(dataset_root, base_model, tmp_path):
+    base = shutil.copytree(base_model, tmp_path / "base")
+    result = training.train(smolvla(dataset_root, tmp_path / "lora", pretrained_path=base, peft={"r": 4}))
+    moved = base.rename(tmp_path / "moved_base")
+    adapter_dir = result.best_checkpoint / "pretrained_model"
+    with pytest.raises(FileNotFoundError, match="--base-dir"):
+        load_policy(adapter_dir)
+    policy, _, _ = load_policy(adapter_dir, base_dir=moved)
+    assert policy.config.vlm_model_name == str(SHIPPED_BACKBONE)
+
+
+def test_the_shipped_smolvla_base_runs_a_suite_from_the_command_line(capsys):
+    from course_lib.evaluate.command import main
+    from course_lib.smolvla.study import SHIPPED_BASE
+
+    assert main(["--policy", str(SHIPPED_BASE), "--suite", "spatial", "--episodes", "1", "--episode-length", "2"]) == 0
+    assert "episodes=1" in capsys.readouterr().out
+
+
 def test_the_study_runs_are_lora_full_and_scratch_with_their_lerobot_commands(monkeypatch, tmp_path):
     from course_lib.config import load_config
     from course_lib.smolvla import study

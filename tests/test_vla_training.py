@@ -316,6 +316,22 @@ def test_a_state_outside_the_statistics_is_warned_once_per_episode_and_counted(p
     assert policy.state_clipped.tolist() == [0, 3]
 
 
+def test_a_lora_run_whose_base_moved_is_evaluated_with_base_dir(pretrained, good_root, cache_dir, tmp_path, capsys):
+    import shutil
+
+    from course_lib.evaluate.command import main
+
+    base_config, _ = pretrained
+    base = shutil.copytree(base_config.output_dir / "best", tmp_path / "base")
+    config = tiny_config(tmp_path / "lora", [good_root], cache_dir, regime="lora", base_dir=base, steps=2, eval_every=2)
+    train_vla(config, progress=False)
+    moved = base.rename(tmp_path / "moved_base")
+    arguments = [str(config.output_dir), "--episodes", "1", "--episode-length", "2"]
+    assert main(arguments) == 2 and "base_dir=" in capsys.readouterr().err
+    assert main([*arguments, "--base-dir", str(moved)]) == 0
+    assert '"n": 1' in capsys.readouterr().out
+
+
 def test_lora_policy_merged_or_not_acts_the_same(pretrained, good_root, cache_dir, tmp_path):
     base_config, _ = pretrained
     config = tiny_config(tmp_path / "lora", [good_root], cache_dir, regime="lora", base_dir=base_config.output_dir,

@@ -39,8 +39,11 @@ def is_vla_run(path: Path) -> bool:
 
 
 def load_policy(checkpoint: Path, device: str = "cpu", n_action_steps: int | None = None,
-                temporal_ensemble: float | None = None):
+                temporal_ensemble: float | None = None, base_dir: Path | None = None):
     """Policy and its saved pre/post-processors (the training statistics travel with the model).
+
+    ``base_dir`` is the base a LoRA checkpoint is applied to, in place of the one it recorded (moved).
+    A SmolVLA checkpoint finds the course's backbone in this checkout even if it names an older place.
 
     ``n_action_steps`` changes how many actions of each predicted chunk run before the policy looks
     at the scene again: an inference setting, so a trained policy can be evaluated with several.
@@ -50,8 +53,11 @@ def load_policy(checkpoint: Path, device: str = "cpu", n_action_steps: int | Non
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies import get_policy_class, make_pre_post_processors
 
+    from course_lib.smolvla.backbone import resolve_backbone_paths
+
     model_dir = resolve_checkpoint(checkpoint)
     policy_config = PreTrainedConfig.from_pretrained(model_dir)
+    tokenizer_overrides = resolve_backbone_paths(policy_config)
     if n_action_steps is not None:
         set_n_action_steps(policy_config, n_action_steps)
     if temporal_ensemble is not None:
@@ -59,13 +65,13 @@ def load_policy(checkpoint: Path, device: str = "cpu", n_action_steps: int | Non
     policy_config.device = device
     policy_config.pretrained_path = model_dir
     if getattr(policy_config, "use_peft", False):
-        policy = load_merged_adapter(model_dir, policy_config)
+        policy = load_merged_adapter(model_dir, policy_config, base_dir)
     else:
         policy = get_policy_class(policy_config.type).from_pretrained(model_dir, config=policy_config)
     policy.eval()
     preprocessor, postprocessor = make_pre_post_processors(
         policy_config, pretrained_path=model_dir,
-        preprocessor_overrides={"device_processor": {"device": device}},
+        preprocessor_overrides={"device_processor": {"device": device}, **tokenizer_overrides},
     )
     return policy, preprocessor, postprocessor
 
@@ -88,22 +94,22 @@ def set_temporal_ensemble(policy_config, coefficient: float) -> None:
     policy_config.n_action_steps = 1  # LeRobot's ACT requires it: a new chunk every step
 
 
-def load_merged_adapter(model_dir: Path, policy_config):
+def load_merged_adapter(model_dir: Path, policy_config, base_dir: Path | None = None):
     """A LoRA checkpoint (``--peft``) as one plain policy: the base it names, with the adapters merged in.
 
     Merging folds ``B @ A`` into each adapted weight, so inference costs what the base costs; the
     adapter folder itself stays small. ``policy_config`` (the fine-tuned run's, with any inference
-    overrides) replaces the base's config.
+    overrides) replaces the base's config; ``base_dir`` replaces the base path the adapter recorded.
     """
     from lerobot.policies import get_policy_class
     from peft import PeftConfig, PeftModel
 
-    base_path = PeftConfig.from_pretrained(model_dir).base_model_name_or_path
+    base_path = str(base_dir) if base_dir else PeftConfig.from_pretrained(model_dir).base_model_name_or_path
     if not base_path:
-        raise ValueError(f"The adapter in {model_dir} names no base policy to load it on.")
-    if Path(base_path).is_absolute() and not Path(base_path).is_dir():
-        raise FileNotFoundError(f"The adapter in {model_dir} was trained on the base {base_path}, which is gone. "
-                                "Put that base back (or retrain the adapter on the base you have).")
+        raise ValueError(f"The adapter in {model_dir} names no base policy to load it on: pass --base-dir (base_dir=).")
+    if (base_dir or Path(base_path).is_absolute()) and not Path(base_path).is_dir():
+        raise FileNotFoundError(f"The adapter in {model_dir} was trained on the base {base_path}, which is not there. "
+                                "Pass --base-dir (base_dir=) the folder that base is in now, or retrain the adapter.")
     policy_config.use_peft = False
     base = get_policy_class(policy_config.type).from_pretrained(base_path, config=policy_config)
     return PeftModel.from_pretrained(base, str(model_dir)).merge_and_unload()

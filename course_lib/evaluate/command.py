@@ -39,6 +39,8 @@ def _parser():
     parser.add_argument("--positions", type=Path, help="spatial suite: a file with one 'x y' (metres) per line")
     parser.add_argument("--instructions", type=Path, help="language suite: a file with one instruction per line")
     parser.add_argument("--episode-length", type=cli.at_least(1), default=300, help="control steps per episode")
+    parser.add_argument("--base-dir", type=Path,
+                        help="a LoRA run's base, where it is now (default: where the run recorded it)")
     return parser
 
 
@@ -57,7 +59,7 @@ def _main(argv: list[str]) -> int:
         resolve_checkpoint(args.checkpoint)  # a wrong path fails before the 10 s of imports
     result = evaluate(args.checkpoint, args.episodes, args.start_seed, args.cube_color, args.episode_length,
                       videos_dir=args.videos_dir, n_videos=args.videos, n_action_steps=args.n_action_steps,
-                      temporal_ensemble=args.temporal_ensemble)
+                      temporal_ensemble=args.temporal_ensemble, base_dir=args.base_dir)
     print(result)
     print(json.dumps({"successes": sum(result.successes), "n": len(result.successes),
                       "success_rate": result.success_rate, "interval": result.interval}))
@@ -76,7 +78,8 @@ def _run_suite(args) -> int:
     scenes = suite_scenes(args.suite or "standard", args.episodes, args.start_seed, args.cube_color, positions,
                           instructions)
     start = time.perf_counter()
-    policy = suite_policy(policy_name, scenes, args.start_seed, args.n_action_steps, args.temporal_ensemble)
+    policy = suite_policy(policy_name, scenes, args.start_seed, args.n_action_steps, args.temporal_ensemble,
+                          args.base_dir)
     outcomes = run_episodes(policy, scenes,
                             episode_length=args.episode_length, progress=False)
     result = summarize(outcomes, time.perf_counter() - start)

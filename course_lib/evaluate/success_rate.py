@@ -81,20 +81,22 @@ def evaluate(
     device: str = "cpu",
     n_action_steps: int | None = None,
     temporal_ensemble: float | None = None,
+    base_dir: Path | None = None,
 ) -> EvalResult:
     """Run ``n_episodes`` seeded episodes with LeRobot's ``eval_policy``; optionally save ``n_videos`` mp4s.
 
     A VLA run of ``course_lib.vla.train`` (not a LeRobot policy) is rolled out on the same seeded
     scenes by :func:`course_lib.rollout.run_episodes` instead (no videos: use ``rollout.episode_video``).
+    ``base_dir``: the base of a LoRA run, where it is now if it moved since training.
     """
     if is_vla_run(checkpoint):
-        return evaluate_vla(checkpoint, n_episodes, start_seed, cube_color, episode_length)
+        return evaluate_vla(checkpoint, n_episodes, start_seed, cube_color, episode_length, base_dir)
     import torch
     from lerobot.envs import close_envs, make_env_pre_post_processors
     from lerobot.scripts.lerobot_eval import eval_policy
 
     check_episode_counts(n_episodes, n_videos)
-    policy, preprocessor, postprocessor = load_policy(checkpoint, device, n_action_steps, temporal_ensemble)
+    policy, preprocessor, postprocessor = load_policy(checkpoint, device, n_action_steps, temporal_ensemble, base_dir)
     env_config = env_config_for(policy, cube_color, episode_length)
     env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_config, policy.config)
     envs, env = _vector_env(env_config)
@@ -114,7 +116,7 @@ def evaluate(
 
 
 def evaluate_vla(folder: Path, n_episodes: int = 100, start_seed: int = DEFAULT_START_SEED, cube_color: str = "red",
-                 episode_length: int = 300) -> EvalResult:
+                 episode_length: int = 300, base_dir: Path | None = None) -> EvalResult:
     """A course VLA on ``n_episodes`` seeded scenes, batched: the numbers ``evaluate`` gives a LeRobot policy."""
     import time
 
@@ -123,7 +125,7 @@ def evaluate_vla(folder: Path, n_episodes: int = 100, start_seed: int = DEFAULT_
 
     check_episode_counts(n_episodes)
     start = time.perf_counter()
-    outcomes = run_episodes(VLAPolicy.from_folder(folder), seeded_scenes(cube_color, n_episodes, start_seed),
+    outcomes = run_episodes(VLAPolicy.from_folder(folder, base_dir=base_dir), seeded_scenes(cube_color, n_episodes, start_seed),
                             episode_length=episode_length)
     return summarize(outcomes, time.perf_counter() - start)
 

@@ -168,15 +168,15 @@ class RandomPolicy:
 
 
 def suite_policy(name: str, scenes, seed: int = 0, n_action_steps: int | None = None,
-                 temporal_ensemble: float | None = None):
+                 temporal_ensemble: float | None = None, base_dir: Path | None = None):
     """``expert``, ``random`` or a checkpoint folder (LeRobot or course VLA) as a BatchPolicy for ``scenes``.
 
     ``n_action_steps`` and ``temporal_ensemble`` are inference settings of a LeRobot checkpoint
-    (see :func:`~course_lib.evaluate.checkpoints.load_policy`).
+    (see :func:`~course_lib.evaluate.checkpoints.load_policy`); ``base_dir`` the base of a LoRA checkpoint.
     """
-    if name in ("expert", "random") and (n_action_steps is not None or temporal_ensemble is not None):
-        raise ValueError(f"--n-action-steps and --temporal-ensemble set how a trained checkpoint runs its chunks; "
-                         f"the {name} policy has none: drop them")
+    if name in ("expert", "random") and (n_action_steps, temporal_ensemble, base_dir) != (None, None, None):
+        raise ValueError(f"--n-action-steps, --temporal-ensemble and --base-dir set how a trained checkpoint loads and "
+                         f"runs; the {name} policy has none: drop them")
     if name == "expert":
         return ExpertPolicy(scenes)
     if name == "random":
@@ -186,8 +186,9 @@ def suite_policy(name: str, scenes, seed: int = 0, n_action_steps: int | None = 
     if is_vla_run(Path(name)):
         from course_lib.vla.policy import VLAPolicy
 
-        return VLAPolicy.from_folder(Path(name))
+        return VLAPolicy.from_folder(Path(name), base_dir=base_dir)
     resolve_checkpoint(Path(name))  # a wrong path fails before torch loads
     from course_lib.rollout import LeRobotBatchPolicy
 
-    return LeRobotBatchPolicy(Path(name), n_action_steps=n_action_steps, temporal_ensemble=temporal_ensemble)
+    return LeRobotBatchPolicy(Path(name), n_action_steps=n_action_steps, temporal_ensemble=temporal_ensemble,
+                              base_dir=base_dir)

@@ -23,6 +23,8 @@ from pathlib import Path
 from course_lib.config import DATA_DIR
 
 SHIPPED_BACKBONE = DATA_DIR / "smolvlm_tiny"
+BACKBONE_PLACEHOLDER = "<course data>/smolvlm_tiny"
+"""What the shipped SmolVLA base names its backbone by: a checkout's absolute path would not survive a move."""
 HUB_BASE = "lerobot/smolvla_base"
 """LeRobot's pretrained SmolVLA (450 M parameters), for learners with the hub and a GPU."""
 REQUIRED_FILES = ("config.json", "tokenizer.json", "tokenizer_config.json", "processor_config.json")
@@ -132,6 +134,26 @@ def check_backbone(folder: str | Path) -> Path:
         raise FileNotFoundError(f"The SmolVLM backbone folder {folder} {what}: {REBUILD_HINT}. "
                                 f"With the model hub, use --policy.path={HUB_BASE} instead.")
     return folder
+
+
+def resolve_backbone(name: str) -> str:
+    """The backbone a saved SmolVLA names, as a folder of this checkout when the name is the shipped one.
+
+    A checkpoint records the backbone's absolute path at training time (the shipped base, a placeholder).
+    After the checkout moves that path is gone, and LeRobot would take it for a hub id (``HFValidationError``).
+    """
+    if name == BACKBONE_PLACEHOLDER or (Path(name).name == SHIPPED_BACKBONE.name and not Path(name).is_dir()):
+        return str(SHIPPED_BACKBONE)
+    return name
+
+
+def resolve_backbone_paths(policy_config) -> dict:
+    """Point a loaded SmolVLA config at this checkout's backbone, in place; return the pre-processor
+    overrides (``make_pre_post_processors(preprocessor_overrides=...)``) that do the same for its tokenizer."""
+    if policy_config.type != "smolvla":
+        return {}
+    policy_config.vlm_model_name = resolve_backbone(policy_config.vlm_model_name)
+    return {"tokenizer_processor": {"tokenizer_name": policy_config.vlm_model_name}}
 
 
 def load_backbone_config(folder: str | Path = SHIPPED_BACKBONE) -> BackboneConfig:

@@ -24,7 +24,7 @@ from typing import Any
 from course_lib import cli
 from course_lib.config import DATA_DIR, CourseConfig, load_config
 from course_lib.record import ensure_recorded
-from course_lib.smolvla.backbone import SHIPPED_BACKBONE
+from course_lib.smolvla.backbone import BACKBONE_PLACEHOLDER, SHIPPED_BACKBONE
 from course_lib.vla.datasets import finetuning_config, pretraining_config
 from course_lib.vla.study import (STUDY_SIZES as VLA_STUDY_SIZES, grounding_scenes, held_out_scenes, load_results,
                                   outcome_summary, pretraining_scenes, run_dir)
@@ -34,7 +34,6 @@ SHIPPED_BASE = DATA_DIR / "smolvla_base"
 """The SmolVLA base the course ships (pretrained at workshop scale by this module; see its README.md)."""
 SHIPPED_VLA_RESULTS = DATA_DIR / "vla_base" / "results.json"
 """The OpenVLA-recipe study's measured results, shipped with its base (used when the workspace has none)."""
-BACKBONE_PLACEHOLDER = "<course data>/smolvlm_tiny"
 REGIMES = ("lora", "full", "scratch")
 STEPS = ("record", "pretrain", "finetune", "evaluate")
 LORA = {"r": 16, "lora_alpha": 16}
@@ -94,13 +93,16 @@ def install_base(course: CourseConfig, source: Path = SHIPPED_BASE) -> Path:
 
     A LeRobot checkpoint names its backbone (and its tokenizer) by absolute path; the shipped copy
     holds a placeholder instead, filled in here, so the installed folder is an ordinary checkpoint:
-    ``lerobot-train --policy.path=<it>`` and ``lerobot-eval --policy.path=<it>`` both load it.
+    ``lerobot-train --policy.path=<it>`` and ``lerobot-eval --policy.path=<it>`` both load it. The
+    json files are written again on every call, so after the checkout moves they name its new place.
     """
     target = course.checkpoints_dir / "smolvla_base_shipped" / "pretrained_model"
     if not (target / "model.safetensors").is_file():
         shutil.rmtree(target, ignore_errors=True)
-        shutil.copytree(source, target, ignore=shutil.ignore_patterns("README.md", "results.json"))
-        replace_in_json_files(target, BACKBONE_PLACEHOLDER, str(SHIPPED_BACKBONE))
+        shutil.copytree(source, target, ignore=shutil.ignore_patterns("README.md", "*.json"))
+    for file in source.glob("*.json"):
+        if file.name != "results.json":
+            (target / file.name).write_text(file.read_text().replace(BACKBONE_PLACEHOLDER, str(SHIPPED_BACKBONE)))
     return target
 
 

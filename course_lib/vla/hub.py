@@ -19,7 +19,8 @@ import numpy as np
 OPENVLA_ID = "openvla/openvla-7b"
 MAX_TRANSFORMERS = (4, 50)
 GPU_MEMORY_GB = {4: 8, 8: 12, 16: 16}  # approximate GPU memory to run inference, by weight bits (bf16 = 16)
-ENV_HINT = "create the environment in environment-openvla.yml (conda env create -f environment-openvla.yml)"
+ENV_HINT = ("use the environment of environment-openvla.yml (conda env create -f environment-openvla.yml, then "
+            "pip install --no-deps -e .), which runs this module only: the notebooks stay in the course's environment")
 
 
 def _version_tuple(version: str) -> tuple[int, int]:

@@ -75,7 +75,7 @@ class VLAPolicy:
             if base is None or not base.is_dir():
                 raise FileNotFoundError(
                     f"The LoRA adapter in {folder} belongs to the base at {base_dir or info.get('base_dir')}, which is "
-                    "not there. Pass base_dir= the pretrained base it was trained on.")
+                    "not there. Pass base_dir= (or --base-dir) the pretrained base it was trained on.")
             model, processor, _, _ = load_base(resolve_run_folder(base))
             model = load_adapter(model, folder)
             if merge:

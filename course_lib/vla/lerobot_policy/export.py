@@ -69,7 +69,14 @@ def _feature(kind: str, shape: tuple[int, ...]):
 
 
 def usage(folder: Path) -> str:
-    """The commands that run the exported policy: LeRobot's evaluation and rollout, and the course's server."""
+    """The commands that run the exported policy: LeRobot's evaluation and rollout, and the course's server.
+
+    ``lerobot-eval`` writes its report and videos under the workspace: its default, ``./outputs/eval``,
+    would land in the learner's checkout.
+    """
+    from course_lib.config import load_config
+
+    eval_dir = load_config().workspace / "eval" / Path(folder).resolve().name
     features = json.loads((folder / "config.json").read_text())["input_features"]
     camera_key = next(key for key in features if key.startswith("observation.images."))
     _, height, width = features[camera_key]["shape"]
@@ -77,7 +84,8 @@ def usage(folder: Path) -> str:
     return "\n".join([
         f"Wrote a LeRobot policy (type course_vla) into {folder}. Run it with:",
         f"  lerobot-eval --policy.path={folder} --env.type=so100_sim --env.cameras='[{camera}]' "
-        f"--env.observation_height={height} --env.observation_width={width} --eval.n_episodes=10 --eval.batch_size=1",
+        f"--env.observation_height={height} --env.observation_width={width} --eval.n_episodes=10 --eval.batch_size=1 "
+        f"--output_dir={eval_dir}",
         f"  lerobot-rollout --strategy.type=base --policy.path={folder} --robot.type=so100_sim "
         f"--robot.cameras='{{{camera}: {{type: so100_sim_camera, width: {width}, height: {height}}}}}' "
         "--task='pick the red cube and place it in the bin' --duration=20 --display_data=false --play_sounds=false",
