@@ -8,6 +8,7 @@ from dataset_fixtures import FPS, IMAGE_SHAPE, JOINTS, TASKS, make_synthetic_dat
 from lerobot.datasets import LeRobotDataset
 
 from course_lib import datasets as ds
+from course_lib.datasets import validation as ds_validation
 
 
 @pytest.fixture(scope="module")
@@ -105,7 +106,7 @@ def test_validation_reports_a_video_shorter_than_its_rows(good_dataset: LeRobotD
     def short_video(*args, **kwargs):
         raise IndexError("Invalid frame index=212 for streamIndex=0; must be less than 212")
 
-    monkeypatch.setattr(ds, "decode_camera", short_video)
+    monkeypatch.setattr(ds_validation, "decode_camera", short_video)
     report = ds.validate_episodes(good_dataset, n=1)
     assert not report.ok and report.episodes[0].failed() == ["images"]
     assert "re-record this episode" in report.episodes[0].results["images"][1]
@@ -121,7 +122,7 @@ def test_validation_counts_the_decoded_frames_of_each_camera(tmp_path: Path) -> 
 
 def test_validation_refuses_frames_that_drift_from_their_rows(good_dataset: LeRobotDataset, monkeypatch) -> None:
     decoded_frame_times = ds.decoded_frame_times
-    monkeypatch.setattr(ds, "decoded_frame_times", lambda *args: decoded_frame_times(*args) + 0.02)
+    monkeypatch.setattr(ds_validation, "decoded_frame_times", lambda *args: decoded_frame_times(*args) + 0.02)
     report = ds.validate_episodes(good_dataset, n=1)
     assert report.episodes[0].failed() == ["video_frames"]
     detail = report.episodes[0].results["video_frames"][1]

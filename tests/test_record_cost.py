@@ -8,7 +8,8 @@ import subprocess
 import sys
 from pathlib import Path
 
-from course_lib import record
+from course_lib.record import loop as record_loop
+from course_lib.record import saving as record_saving
 from course_lib.datasets import load_local_dataset, validate_episodes
 from course_lib.record import SNAPSHOT, RecordConfig, record_demonstrations
 
@@ -31,7 +32,7 @@ def file_states(root: Path) -> dict[str, tuple[int, int]]:
 def test_each_save_snapshots_the_same_few_files_and_adds_the_same_number_of_new_ones(tmp_path, monkeypatch):
     root = tmp_path / "d"
     snapshots, saves = [], []
-    begin_save, save_episode_safely = record.begin_save, record.save_episode_safely
+    begin_save, save_episode_safely = record_saving.begin_save, record_saving.save_episode_safely
 
     def measured_begin_save(dataset_root):
         begin_save(dataset_root)
@@ -46,8 +47,8 @@ def test_each_save_snapshots_the_same_few_files_and_adds_the_same_number_of_new_
                       {name for name in before if after.get(name) != before[name]}))
         return reopened
 
-    monkeypatch.setattr(record, "begin_save", measured_begin_save)
-    monkeypatch.setattr(record, "save_episode_safely", measured_save)
+    monkeypatch.setattr(record_saving, "begin_save", measured_begin_save)
+    monkeypatch.setattr(record_loop, "save_episode_safely", measured_save)
     record_demonstrations(small_config(root), progress=False)
 
     assert len(snapshots) == len(saves) == 5
@@ -101,7 +102,7 @@ def test_a_kill_between_save_and_finalize_loses_only_that_episode(tmp_path):
     killed = subprocess.run([sys.executable, "-c", KILLED_BEFORE_FINALIZE, str(root)], env=os.environ,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True, timeout=300)
     assert killed.returncode == 9, killed.stderr[-2000:]
-    assert record.repair_interrupted_save(root)
+    assert record_saving.repair_interrupted_save(root)
     dataset = load_local_dataset(root)
     assert dataset.num_episodes == 2
     videos = {str(path.relative_to(root)) for path in root.glob("videos/*/chunk-*/file-*")}

@@ -8,6 +8,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -16,6 +17,7 @@ import torch
 from dataset_fixtures import make_synthetic_dataset
 
 from course_lib import train as training
+from course_lib.train import loop as training_loop
 from course_lib.datasets import Split, load_local_dataset, save_split, split_path
 
 FEATURES = training.CAMERA_FEATURES
@@ -238,7 +240,7 @@ def test_a_split_of_other_episodes_is_refused(dataset_root, tmp_path):
 def test_a_run_that_reaches_its_last_step_has_finished_even_when_patience_runs_out(dataset_root, tmp_path,
                                                                                    monkeypatch):
     losses = iter([1.0, 2.0, 3.0])
-    monkeypatch.setattr(training, "validation_loss", lambda *args, **kwargs: next(losses))
+    monkeypatch.setattr(training_loop, "validation_loss", lambda *args, **kwargs: next(losses))
     result = training.train(tiny(dataset_root, tmp_path / "run", patience=1))  # evaluations at steps 2, 4
     assert (result.stop_reason, result.final_step) == ("finished", 4)
     assert training.train(tiny(dataset_root, tmp_path / "run", patience=1)).stop_reason == "finished"  # rerun
@@ -281,7 +283,7 @@ def test_a_state_only_policy_decodes_no_camera_video(dataset_root, tmp_path):
 
 
 def test_only_a_jump_above_the_recent_gradient_norms_is_a_spike():
-    recent = training.deque(maxlen=training.GRAD_NORM_WINDOW)
+    recent = deque(maxlen=training.GRAD_NORM_WINDOW)
     for norm in np.geomspace(500, 15, 100):  # ACT from scratch: huge at first, then steadily 10-25
         assert training.gradient_spike(float(norm), recent) is None
         recent.append(float(norm))

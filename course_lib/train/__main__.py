@@ -1,0 +1,3 @@
+from course_lib.train.command import main
+
+raise SystemExit(main())
