@@ -44,8 +44,9 @@ def policy_config_for(config: TrainConfig, device: str):
             options["pretrained_backbone_weights"] = None
         policy_config = make_policy_config(config.policy, device=device, push_to_hub=False, **options)
     if config.policy == "smolvla":
-        from course_lib.smolvla.backbone import check_backbone
+        from course_lib.smolvla.backbone import check_backbone, resolve_backbone_paths
 
+        resolve_backbone_paths(policy_config)  # a checkpoint saved in a checkout that has moved since
         if not str(policy_config.vlm_model_name).startswith("HuggingFaceTB/"):
             check_backbone(policy_config.vlm_model_name)
     mapping = policy_config.normalization_mapping
