@@ -368,3 +368,20 @@ def test_help_lists_the_options():
     result = subprocess.run([sys.executable, "-m", "course_lib.sim.rig", "--help"], capture_output=True, text=True,
                             timeout=60 * load_factor())
     assert result.returncode == 0 and "--state-dir" in result.stdout and "--leader" in result.stdout
+
+
+def test_the_control_socket_is_its_users_alone_whatever_the_umask(tmp_path):
+    import os
+    import stat
+
+    from course_lib.sim.rig.control import ControlServer
+
+    previous = os.umask(0)  # the most permissive a learner's shell could have
+    try:
+        server = ControlServer(tmp_path / "rig.sock", rig=None)
+    finally:
+        os.umask(previous)
+    try:
+        assert stat.S_IMODE(os.stat(tmp_path / "rig.sock").st_mode) == 0o600
+    finally:
+        server.server_close()

@@ -159,7 +159,10 @@ class ControlServer(socketserver.ThreadingMixIn, socketserver.UnixStreamServer):
                 f"({MAX_SOCKET_PATH_BYTES} bytes): use a shorter --state-dir"
             )
         path.unlink(missing_ok=True)  # left by a rig that was killed: the state folder's lock says none runs now
-        super().__init__(str(path), _Connection)
+        super().__init__(str(path), _Connection, bind_and_activate=False)
+        self.server_bind()
+        os.chmod(path, 0o600)  # before listen(): only the rig's user may drive the arm, whatever the umask allowed
+        self.server_activate()
         self.path = path
         self.commands = Commands(rig)
         self._thread = threading.Thread(target=self.serve_forever, name="rig-control", daemon=True)
