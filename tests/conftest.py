@@ -1,6 +1,8 @@
 """Test-wide settings: never touch the model hub, keep torch to the machine's two cores."""
 
 import os
+import tempfile
+from pathlib import Path
 
 os.environ["HF_HUB_OFFLINE"] = "1"
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -24,3 +26,15 @@ def back_to_normal_priority():
 
 # The synthetic dataset's fixtures (good_root, good_dataset) are available to every test module.
 pytest_plugins = ["dataset_fixtures"]
+
+
+@pytest.fixture
+def short_dir():
+    """A folder with a short path: pytest's ``tmp_path`` can exceed the 107 bytes a socket path may have."""
+    with tempfile.TemporaryDirectory(prefix="deploy-") as folder:
+        yield Path(folder)
+
+
+@pytest.fixture
+def socket_path(short_dir: Path) -> Path:
+    return short_dir / "policy.sock"

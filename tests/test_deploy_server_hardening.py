@@ -45,18 +45,6 @@ PATIENCE_S = 60.0
 # ── Helpers ─────────────────────────────────────────────────────────────────────────────────
 
 
-@pytest.fixture
-def short_dir():
-    """A folder with a short path: pytest's ``tmp_path`` can exceed the 107 bytes a socket path may have."""
-    with tempfile.TemporaryDirectory(prefix="deploy-") as folder:
-        yield Path(folder)
-
-
-@pytest.fixture
-def socket_path(short_dir: Path) -> Path:
-    return short_dir / "policy.sock"
-
-
 class GatedPolicy(DummyPolicy):
     """A dummy that computes only once ``gate`` is open, and counts the requests that reached it."""
 

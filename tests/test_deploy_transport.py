@@ -9,7 +9,6 @@ import stat
 import struct
 import subprocess
 import sys
-import tempfile
 import threading
 import time
 from collections.abc import Iterator
@@ -32,18 +31,6 @@ TOKEN = "a-shared-token-of-31-characters"  # a server refuses a token shorter th
 
 
 # ── Helpers ─────────────────────────────────────────────────────────────────────────────────
-
-
-@pytest.fixture
-def short_dir():
-    """A folder with a short path: pytest's ``tmp_path`` can exceed the 107 bytes a socket path may have."""
-    with tempfile.TemporaryDirectory(prefix="deploy-") as folder:
-        yield Path(folder)
-
-
-@pytest.fixture
-def socket_path(short_dir: Path) -> Path:
-    return short_dir / "policy.sock"
 
 
 @pytest.fixture
