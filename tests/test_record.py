@@ -268,10 +268,14 @@ def test_distractors_put_the_target_and_one_other_cube_on_the_table(tmp_path, mo
 
 def test_without_distractors_the_scenes_are_drawn_as_before(tmp_path, monkeypatch):
     resets = spy_on_resets(monkeypatch)
+    from course_lib.sim.look import Look
+
     record_demonstrations(small_config(tmp_path / "d", num_episodes=1, cameras=()), progress=False)
-    # SO100Sim's constructor resets with a seed only, and the robot's own reset names its cubes.
-    recorder_resets = [call for call in resets if "cube_color" in call and "cubes" not in call]
-    assert len(recorder_resets) == 1 and set(recorder_resets[0]) == {"seed", "cube_color"}
+    # Only the recorder names a look (SO100Sim's constructor and the robot's own reset do not): the
+    # default table, as the scene file looks, as in every dataset recorded before.
+    recorder_resets = [call for call in resets if "look" in call]
+    assert len(recorder_resets) == 1 and set(recorder_resets[0]) == {"seed", "cube_color", "cubes", "look"}
+    assert recorder_resets[0]["cubes"] is None and recorder_resets[0]["look"] == Look()
 
 
 @pytest.mark.parametrize("colors, distractors, problem", [

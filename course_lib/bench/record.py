@@ -11,6 +11,11 @@
   renderer's, the video encoders') per recorded frame. On ``cpus`` cores the real-time factor
   cannot exceed ``cpus * 1000 / fps / cpu_ms_per_frame``; compare it with the load average
   (``load_1min``, taken before the run) to tell a slow recorder from a busy machine;
+- ``plain_record_rtf_96x128`` and ``randomized_record_rtf_96x128``: the fast recorder at the workshop
+  camera dataset's settings (notebook 04: red cube, front + wrist at 96×128, cube poses stored), the
+  same episodes and scene seeds, once as recorded and once under domain randomization
+  (:class:`course_lib.sim.randomize.Randomization`, its default ranges). Only the look differs, so the
+  ratio of the two is what randomization costs;
 - ``lerobot_record_rtf_480x640``: the same for ``lerobot-record`` with the simulator plugins.
   It paces itself at the dataset's fps, so 1.0 is its ceiling; its start-up cost is measured by a
   run that records zero episodes and subtracted.
@@ -23,13 +28,15 @@ import os
 import resource
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 from course_lib.config import CourseConfig
 from course_lib.datasets import load_local_dataset
 from course_lib.lerobot_cli import run_lerobot_cli
-from course_lib.record import RecordConfig, lerobot_record_command, record_demonstrations
+from course_lib.record import RecordConfig, course_record_config, lerobot_record_command, record_demonstrations
 from course_lib.sim import task_for
+from course_lib.sim.randomize import Randomization
 
 
 def main(argv: list[str]) -> int:
@@ -44,6 +51,10 @@ def main(argv: list[str]) -> int:
         print(f"fast_record_rtf_480x640={fast.realtime_factor:.2f}", flush=True)
         print(f"fast_record_save_s_per_episode={fast.save_s / fast.kept:.2f}")
         print(f"fast_record_cpu_ms_per_frame={(_cpu_s() - cpu_start) * 1000 / fast.frames:.1f}")
+        for name, randomize in (("plain", None), ("randomized", Randomization())):
+            report = record_demonstrations(_workshop_camera_config(scratch / name, args.episodes, randomize),
+                                           progress=False)
+            print(f"{name}_record_rtf_96x128={report.realtime_factor:.2f}", flush=True)
         startup_s = _time_lerobot_record(scratch / "empty", 0, args.episode_time_s)
         wall_s = _time_lerobot_record(scratch / "paced", args.episodes, args.episode_time_s)
         paced = load_local_dataset(scratch / "paced")
@@ -58,6 +69,12 @@ def _cpu_s() -> float:
     """CPU seconds of this process, all threads (the encoders and the renderer run in their own)."""
     usage = resource.getrusage(resource.RUSAGE_SELF)
     return usage.ru_utime + usage.ru_stime
+
+
+def _workshop_camera_config(root: Path, episodes: int, randomize: Randomization | None) -> RecordConfig:
+    """Notebook 04's camera dataset at workshop scale (``course_record_config``), in ``root``, nothing spoiled."""
+    config = course_record_config(CourseConfig(scale="workshop"), colors=("red",), randomize=randomize)
+    return replace(config, root=root, num_episodes=episodes, perturbation_rate=0.0)
 
 
 def _time_lerobot_record(root: Path, episodes: int, episode_time_s: float) -> float:

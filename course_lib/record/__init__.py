@@ -14,14 +14,19 @@ A small rate of the expert's episodes is deliberately spoiled (the cube is nudge
 expert has planned its grasp, or the gripper opens in mid-air), so the failure filter has real
 work to do, as it would with human demonstrations.
 
+``RecordConfig(randomize=Randomization())`` records each episode under its own light, camera pose and
+paint (domain randomization, :mod:`course_lib.sim.randomize`); off by default.
+
 The package, one module per idea: :mod:`.config` (what to record, the course's datasets),
 :mod:`.writer` (frames into the dataset, as ``lerobot-record`` builds them), :mod:`.saving`
-(kill-safe saving: snapshot and repair), :mod:`.loop` (the fast recorder), :mod:`.command` (the
-``lerobot-record`` command) and :mod:`.teleop` (a leader arm driven from a notebook).
+(kill-safe saving: snapshot and repair), :mod:`.randomized` (a randomized dataset's note of its
+ranges), :mod:`.loop` (the fast recorder), :mod:`.command` (the ``lerobot-record`` command) and
+:mod:`.teleop` (a leader arm driven from a notebook).
 """
 
 from course_lib.record.config import RecordConfig, RecordReport, course_record_config
 from course_lib.record.writer import add_frame, dataset_features, make_robot, open_dataset, wait_for_encoder
+from course_lib.record.randomized import RANDOMIZATION_FILE, recorded_randomization
 from course_lib.record.saving import SNAPSHOT, begin_save, repair_interrupted_save, save_episode_safely
 from course_lib.record.loop import ensure_demonstrations, ensure_recorded, record_demonstrations
 from course_lib.record.command import lerobot_record_command

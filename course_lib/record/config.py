@@ -15,6 +15,7 @@ from lerobot.utils.constants import OBS_STR
 
 from course_lib.config import CourseConfig
 from course_lib.sim import CUBE_COLORS
+from course_lib.sim.randomize import Randomization
 from course_lib.sim.scene import DEFAULT_CUBES
 
 
@@ -50,6 +51,11 @@ class RecordConfig:
     """Frames recorded after the expert's plan ends, so the episode shows the arm at rest."""
     privileged_state: bool = False
     """Also store the task cube's pose as ``observation.environment_state`` (for teaching baselines)."""
+    randomize: Randomization | None = None
+    """Domain randomization: each episode under its own light, camera pose and paint, drawn within these ranges
+    from its scene seed (:func:`course_lib.sim.randomize.look_for_episode`). ``None``: every episode looks as
+    the scene file does, as in every dataset recorded before. A randomized dataset keeps its ranges in
+    ``course_randomization.json`` (:mod:`course_lib.record.randomized`)."""
     video_codec: str = "h264"
     """H.264 encodes about twice as fast as LeRobot's default AV1 (``"libsvtav1"``) on a 2-core CPU
     at 480×640, at the cost of larger files; both decode fast for training."""
@@ -66,6 +72,18 @@ class RecordConfig:
                                  f"{alone[0]!r}: name at least one colour other than each target, or pass None")
         if not 0.0 <= self.perturbation_rate < 1.0:
             raise ValueError(f"perturbation_rate must be in [0, 1), got {self.perturbation_rate}")
+        check_randomize(self.randomize, self.cameras)
+
+
+def check_randomize(randomize: object, cameras: tuple[str, ...]) -> None:
+    """Refuse ranges of the wrong type, and randomization where no camera would see it."""
+    if randomize is not None and not isinstance(randomize, Randomization):
+        raise ValueError(f"randomize must be a course_lib.sim.randomize.Randomization or None, got "
+                         f"{type(randomize).__name__}: write randomize=Randomization() or "
+                         "randomize=Randomization(light=(0.5, 1.7))")
+    if randomize is not None and not cameras:
+        raise ValueError("randomize changes only what the cameras see, and this recording has no camera: "
+                         "add cameras=('front',) or pass randomize=None")
 
 
 def check_colors(colors: tuple[str, ...], name: str) -> None:
@@ -116,19 +134,22 @@ def encoding_options(config: RecordConfig) -> dict:
             "rgb_encoder": RGBEncoderConfig(vcodec=config.video_codec, preset=preset)}
 
 
-def course_record_config(course: CourseConfig, colors: tuple[str, ...] = DEFAULT_CUBES) -> RecordConfig:
+def course_record_config(course: CourseConfig, colors: tuple[str, ...] = DEFAULT_CUBES,
+                         randomize: Randomization | None = None) -> RecordConfig:
     """A course dataset at this scale: both cameras, the cube poses stored too.
 
     With the two default colours (``DEFAULT_CUBES``) it holds two tasks (the language-conditioned
     policies of later notebooks need that); with one colour it is the single-task dataset the
     baselines of notebook 04 train on, with ``single_task_episodes`` of them. The poses are
-    something no real robot records; only the teaching baseline uses them.
+    something no real robot records; only the teaching baseline uses them. With ``randomize`` it is
+    the same dataset (the same scenes and motions) under a new look per episode, in a folder of its own.
     """
     sizes = course.sizes
     both_tasks = set(colors) == set(DEFAULT_CUBES)
     task = "pick_place" if both_tasks else "pick_" + "_".join(colors)
-    name = f"so100_sim_{task}_{course.scale}"  # one dataset per scale: their image sizes differ
+    # One dataset per scale (their image sizes differ), and a randomized one beside the plain one.
+    name = f"so100_sim_{task}_{course.scale}" + ("" if randomize is None else "_randomized")
     return RecordConfig(root=course.datasets_dir / name, repo_id=f"local/{name}", colors=tuple(colors),
                         num_episodes=sizes.record_episodes if both_tasks else sizes.single_task_episodes,
                         image_height=sizes.record_height, image_width=sizes.record_width, seed=course.seed,
-                        privileged_state=True)
+                        privileged_state=True, randomize=randomize)

@@ -18,10 +18,12 @@ from tqdm.auto import tqdm
 
 from course_lib.config import CourseConfig
 from course_lib.record.config import ENVIRONMENT_STATE_NAMES, RecordConfig, RecordReport, course_record_config
+from course_lib.record.randomized import check_randomization
 from course_lib.record.saving import repair_interrupted_save, save_episode_safely
 from course_lib.record.writer import add_frame, dataset_features, make_robot, open_dataset
 from course_lib.robots import SO100SimRobot
 from course_lib.sim import ScriptedExpert, task_for
+from course_lib.sim.randomize import Randomization, look_for_episode
 from course_lib.sim.scene import CUBE_HALF_SIZE, DEFAULT_CUBES
 from course_lib.sim.units import GRIPPER_INDEX
 
@@ -71,13 +73,11 @@ def record_episode(robot: SO100SimRobot, dataset: LeRobotDataset, color: str, se
                    spoiler: EpisodeSpoiler, config: RecordConfig, cubes: tuple[str, ...] | None = None) -> str | None:
     """Record one attempt into the dataset's episode buffer; return why it failed, or None.
 
-    ``cubes``: the cubes on the table (None: the simulator's default ones).
+    ``cubes``: the cubes on the table (None: the simulator's default ones). The episode's look comes from
+    its scene seed alone, so the same seed gives the same scene under the same look.
     """
     sim = robot.sim
-    if cubes is None:
-        sim.reset(seed=seed, cube_color=color)
-    else:
-        sim.reset(seed=seed, cube_color=color, cubes=cubes)
+    sim.reset(seed=seed, cube_color=color, cubes=cubes, look=look_for_episode(seed, config.randomize))
     expert = ScriptedExpert(sim, color)
     spoiler.after_planning(robot, color)
     task = task_for(color)
@@ -166,13 +166,15 @@ def record_demonstrations(config: RecordConfig, progress: bool = True) -> Record
 
 
 def ensure_demonstrations(course: CourseConfig, colors: tuple[str, ...] = DEFAULT_CUBES,
-                          progress: bool = True) -> tuple[Path, RecordReport | None]:
+                          progress: bool = True, randomize: Randomization | None = None
+                          ) -> tuple[Path, RecordReport | None]:
     """Record a course dataset, or only the episodes it still lacks; return its root.
 
     Every notebook after 02 calls this, so each can run on its own: the first one to need the
-    data records it, the others reuse it from the workspace.
+    data records it, the others reuse it from the workspace. ``randomize`` gives the randomized
+    dataset beside the plain one (see :func:`~course_lib.record.config.course_record_config`).
     """
-    return ensure_recorded(course_record_config(course, colors), progress)
+    return ensure_recorded(course_record_config(course, colors, randomize), progress)
 
 
 def ensure_recorded(config: RecordConfig, progress: bool = True) -> tuple[Path, RecordReport | None]:
@@ -184,6 +186,7 @@ def ensure_recorded(config: RecordConfig, progress: bool = True) -> tuple[Path, 
     existing = 0
     if (config.root / "meta" / "info.json").is_file():
         repair_interrupted_save(config.root)
+        check_randomization(config)  # a complete dataset of another kind must not pass for this one
         existing = LeRobotDataset(config.repo_id, root=config.root).num_episodes
     if existing >= config.num_episodes:
         return config.root, None

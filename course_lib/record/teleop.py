@@ -12,6 +12,7 @@ from course_lib.record.saving import save_episode_safely
 from course_lib.record.writer import add_frame, dataset_features, make_robot, open_dataset
 from course_lib.robots import SO100SimRobot
 from course_lib.sim import task_for
+from course_lib.sim.randomize import look_for_episode
 
 
 class TeleopRecorder:
@@ -40,7 +41,8 @@ class TeleopRecorder:
             robot = make_robot(self.config)
             self.dataset = open_dataset(self.config, dataset_features(robot, self.config.privileged_state))
             robot.connect()
-            robot.sim.reset(seed=self.config.seed, cube_color=self.color)
+            seed = self.config.seed
+            robot.sim.reset(seed=seed, cube_color=self.color, look=look_for_episode(seed, self.config.randomize))
             self.leader.connect()
             self._loop(robot, task_for(self.color))
             self.succeeded = robot.sim.is_success(self.color)

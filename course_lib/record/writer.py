@@ -22,6 +22,7 @@ from course_lib.record.config import (
     RecordConfig,
     encoding_options,
 )
+from course_lib.record.randomized import check_randomization, note_randomization
 from course_lib.record.saving import repair_interrupted_save
 from course_lib.robots import SimCameraConfig, SO100SimRobot, SO100SimRobotConfig
 
@@ -53,7 +54,8 @@ def dataset_features(robot: SO100SimRobot, privileged_state: bool) -> dict[str, 
 
 
 def open_dataset(config: RecordConfig, features: dict[str, dict]) -> LeRobotDataset:
-    """Create the dataset, or resume it; refuse to touch an existing one without ``resume``."""
+    """Create the dataset, or resume it; refuse to touch an existing one without ``resume``, or to append
+    episodes randomized unlike its own (:func:`~course_lib.record.randomized.check_randomization`)."""
     exists = (config.root / "meta" / "info.json").is_file()
     if exists and not config.resume:
         raise FileExistsError(
@@ -66,8 +68,11 @@ def open_dataset(config: RecordConfig, features: dict[str, dict]) -> LeRobotData
         if config.root.exists() and any(config.root.iterdir()):
             raise FileExistsError(f"{config.root} exists but is not a LeRobot dataset; choose an empty folder.")
         check_writable(config.root.parent)
-        return LeRobotDataset.create(config.repo_id, config.fps, features=features, root=config.root,
-                                     robot_type=SO100SimRobot.name, use_videos=True, **encoding_options(config))
+        dataset = LeRobotDataset.create(config.repo_id, config.fps, features=features, root=config.root,
+                                        robot_type=SO100SimRobot.name, use_videos=True, **encoding_options(config))
+        note_randomization(config)
+        return dataset
+    check_randomization(config)
     dataset = LeRobotDataset.resume(config.repo_id, root=config.root, **encoding_options(config))
     check_same_features(dataset, features)
     return dataset

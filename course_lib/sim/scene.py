@@ -157,7 +157,7 @@ class SO100Sim:
         ``cubes`` are the colours on the table (they must include ``cube_color``); ``None`` means
         ``default_cubes(cube_color, seed)``. The others are parked out of sight. ``cube_xy`` pins
         the ``cube_color`` cube's position (the rest stay random). ``look`` changes the light, the
-        front camera's pose or the cube's paint for this episode (``None``: as recorded). Everything
+        front camera's pose or the paint for this episode (``None``: as recorded). Everything
         is checked, and the layout drawn, before anything changes, so a refused reset leaves the
         scene as it was.
         """
