@@ -3,9 +3,9 @@
 ``course_lib.evaluate`` drives LeRobot's own ``eval_policy``, which takes LeRobot policies only. The
 VLAs of notebook 04b are transformers models, and comparing them with ACT is only fair on the *same*
 scenes. So this module defines one small interface every policy is wrapped in (:class:`BatchPolicy`)
-and one loop that runs it on a list of :class:`Scene` s. A scene is a seed plus what lies on the
-table; ``SO100PickPlaceEnv.reset(seed=…)`` lays out the same scene as ``lerobot-eval`` does for that
-seed, so the numbers agree with ``course_lib.evaluate``'s.
+and one loop that runs it on a list of :class:`~course_lib.scenes.Scene` s (defined in
+:mod:`course_lib.scenes`, re-exported here); ``SO100PickPlaceEnv.reset(seed=…)`` lays out the same scene
+as ``lerobot-eval`` does for that seed, so the numbers agree with ``course_lib.evaluate``'s.
 
 Episodes run in lock-step batches (``n_envs`` at a time): a VLA decodes its action tokens for the
 whole batch in one call, which on a CPU costs little more than decoding for one episode.
@@ -21,13 +21,15 @@ from typing import TYPE_CHECKING, Protocol
 import numpy as np
 from tqdm.auto import tqdm
 
-from course_lib.evaluate import DEFAULT_START_SEED, EvalResult, wilson_interval
 from course_lib.evaluate.failures import FirstClose, GroundTruth, classify_failure, first_close, tilt
+from course_lib.evaluate.stats import EvalResult, wilson_interval
+from course_lib.scenes import DEFAULT_START_SEED, Scene, seeded_scenes
 
 if TYPE_CHECKING:
     from pathlib import Path
 
-    from course_lib.sim.look import Look
+__all__ = ["DEFAULT_IMAGE_SIZE", "DEFAULT_START_SEED", "BatchPolicy", "EpisodeOutcome", "LeRobotBatchPolicy", "Scene",
+           "episode_video", "render_settings", "run_episodes", "seeded_scenes", "stack_observations", "summarize"]
 
 
 DEFAULT_IMAGE_SIZE = (96, 128)
@@ -47,38 +49,6 @@ class BatchPolicy(Protocol):
         ``active`` marks the episodes still running; a policy may skip work for the others (their
         actions are ignored).
         """
-
-
-@dataclass(frozen=True)
-class Scene:
-    """One evaluation episode: the seed that lays out the table, the cube to pick, what else lies there."""
-
-    seed: int
-    cube_color: str
-    cubes: tuple[str, ...] | None = None
-    """Colours on the table; ``None`` is the scene's default for ``cube_color`` (``default_cubes``)."""
-    instruction: str | None = None
-    """What the policy is told; ``None`` is the standard ``task_for(cube_color)``."""
-    cube_xy: tuple[float, float] | None = None
-    """Where the named cube lies (metres, table frame); ``None`` is where the seed puts it."""
-    look: Look | None = None
-    """The light, camera pose and cube paint (``course_lib.sim.look``); ``None`` is as recorded."""
-    variant: str | None = None
-    """A name for what this scene changes, so a suite can report each change on its own."""
-
-    @property
-    def task(self) -> str:
-        from course_lib.sim import task_for
-
-        return self.instruction or task_for(self.cube_color)
-
-
-def seeded_scenes(cube_color: str, n_episodes: int, start_seed: int = DEFAULT_START_SEED,
-                  cubes: tuple[str, ...] | None = None) -> list[Scene]:
-    """``n_episodes`` scenes with consecutive seeds, as ``lerobot-eval`` numbers its episodes."""
-    if n_episodes < 1:
-        raise ValueError(f"n_episodes must be at least 1, got {n_episodes}")
-    return [Scene(start_seed + i, cube_color, cubes) for i in range(n_episodes)]
 
 
 @dataclass
@@ -245,7 +215,7 @@ class LeRobotBatchPolicy:
 
     def __init__(self, checkpoint, device: str = "cpu", n_action_steps: int | None = None,
                  temporal_ensemble: float | None = None, base_dir: Path | None = None):
-        from course_lib.evaluate import load_policy
+        from course_lib.evaluate.checkpoints import load_policy
 
         self.policy, self.preprocessor, self.postprocessor = load_policy(checkpoint, device, n_action_steps,
                                                                          temporal_ensemble, base_dir)
@@ -262,7 +232,9 @@ class LeRobotBatchPolicy:
 
         batch = {"observation.state": torch.from_numpy(observations["state"]), "task": tasks}
         for key, camera in zip(self.image_keys, self.cameras):
-            batch[key] = torch.from_numpy(observations[camera]).permute(0, 3, 1, 2).float() / 255.0
+            # Contiguous, as LeRobot's preprocess_observation makes it: a strided image takes another convolution
+            # path, and the actions then differ from lerobot-eval's in the last bit (tests/test_evaluate.py).
+            batch[key] = torch.from_numpy(observations[camera]).permute(0, 3, 1, 2).contiguous().float() / 255.0
         return self.preprocessor(batch)
 
     def act(self, observations: dict[str, np.ndarray], tasks: list[str], active: np.ndarray) -> np.ndarray:

@@ -108,3 +108,21 @@ def test_default_workspace_is_gitignored_folder_in_checkout():
     root = Path(__file__).resolve().parent.parent
     assert workspace == root / "workspace"
     assert "workspace/" in (root / ".gitignore").read_text().splitlines()
+
+
+def test_require_at_least_names_the_first_setting_too_small():
+    from dataclasses import dataclass
+
+    from course_lib.checks import require_at_least
+
+    @dataclass
+    class Sizes:
+        steps: int = 3
+        batch_size: int = 0
+        eval_every: int = -1
+
+    require_at_least(Sizes(batch_size=1, eval_every=1), ("steps", "batch_size", "eval_every"))
+    with pytest.raises(ValueError, match=r"^batch_size must be at least 1, got 0\.$"):
+        require_at_least(Sizes(), ("steps", "batch_size", "eval_every"))
+    with pytest.raises(ValueError, match="steps must be at least 4, got 3"):
+        require_at_least(Sizes(), ("steps",), minimum=4)

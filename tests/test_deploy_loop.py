@@ -339,7 +339,9 @@ def test_the_deploy_benchmark_prints_every_number(capsys):
     assert deploy.main(["--requests", "50", "--seconds", "2"]) == 0
     printed = dict(line.split("=", 1) for line in capsys.readouterr().out.splitlines() if "=" in line)
     required = ["server_overhead_ms_p50", "server_overhead_ms_p99", "effective_control_hz", "policy_inference_hz",
-                "control_period_ms_p50", "control_period_ms_p99", "lerobot_async_overhead_ms_p50"]
+                "control_period_ms_p50", "control_period_ms_p99", "lerobot_async_overhead_ms_p50",
+                "overload_clients", "overload_tries", "overload_answered_fraction", "overload_p99_ms",
+                "overload_single_p99_ms", "overload_after_load_ms", "overload_server_threads_peak"]
     assert all(name in printed for name in required), printed
     assert np.isfinite(float(printed["lerobot_async_overhead_ms_p50"])), printed.get("lerobot_async_error")
     assert float(printed["effective_control_hz"]) > float(printed["policy_inference_hz"])

@@ -125,3 +125,40 @@ def test_a_tiny_diffusion_checkpoint_is_evaluated_like_act(tmp_path, capsys):
     assert evaluation.main(["--policy", str(run), "--episodes", "2", "--episode-length", "4"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[-3].startswith("success_rate=") and lines[-1].startswith("ci_high=")
+
+
+def test_lerobots_eval_loop_and_the_course_rollout_take_the_same_actions(tmp_path):
+    """Two engines roll LeRobot policies out: LeRobot's own (``evaluate``) and the course's (``rollout``).
+
+    On the same checkpoint and seed they must send the arm the very same actions, bit for bit, or the
+    suites' numbers and ``lerobot-eval``'s would drift apart without anyone noticing.
+    """
+    import torch
+    from lerobot.envs import close_envs, make_env_pre_post_processors
+    from lerobot.scripts.lerobot_eval import rollout as lerobot_rollout
+
+    from course_lib.evaluate.success_rate import _vector_env, env_config_for, per_step_bars_hidden
+    from course_lib.rollout import LeRobotBatchPolicy, run_episodes
+    from course_lib.scenes import seeded_scenes
+
+    run = train_tiny(tmp_path, "act")
+    policy, preprocessor, postprocessor = load_policy(run)
+    env_config = env_config_for(policy, episode_length=8)
+    env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_config, policy.config)
+    envs, env = _vector_env(env_config)
+    try:
+        with torch.no_grad(), per_step_bars_hidden():
+            lerobots = lerobot_rollout(env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor,
+                                       seeds=[10_000])["action"][0].numpy()
+    finally:
+        close_envs(envs)
+
+    class Recorded(LeRobotBatchPolicy):
+        def act(self, observations, tasks, active):
+            actions = super().act(observations, tasks, active)
+            sent.append(actions[0])
+            return actions
+
+    sent = []
+    run_episodes(Recorded(run), seeded_scenes("red", 1), episode_length=8, progress=False)
+    assert lerobots.shape == (8, 6) and np.array_equal(np.stack(sent), lerobots)

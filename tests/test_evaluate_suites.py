@@ -117,3 +117,16 @@ def test_an_expert_asked_for_more_scenes_than_it_was_given_says_so():
     expert = ExpertPolicy(seeded_scenes("red", 1))
     with pytest.raises(ValueError, match="given 1 more scene"):
         expert.reset(2)
+
+
+def test_the_scenes_keep_their_old_import_paths():
+    """``course_lib.scenes`` holds them now; the notebooks and learners' code of before still import them."""
+    from course_lib import rollout, scenes
+    from course_lib.evaluate import DEFAULT_START_SEED, suites
+    from course_lib.vla import study
+
+    assert (rollout.Scene, rollout.seeded_scenes) == (scenes.Scene, scenes.seeded_scenes)
+    assert (suites.suite_scenes, suites.read_positions, suites.EDGE_POSITIONS) == (
+        scenes.suite_scenes, scenes.read_positions, scenes.EDGE_POSITIONS)
+    assert (study.held_out_scenes, study.grounding_scenes) == (scenes.held_out_scenes, scenes.grounding_scenes)
+    assert DEFAULT_START_SEED == scenes.DEFAULT_START_SEED

@@ -15,21 +15,9 @@ process, so the numbers are the transport's, not the network's.
 - ``server_overhead_act_ms_p50`` / ``_p99`` and ``act_compute_ms_p50``: the same with a tiny,
   untrained ACT checkpoint (``LeRobotChunkPolicy``), the like-for-like comparison with LeRobot's.
 
-**Overload** (``--overload-seconds``, default 3): ``--overload-clients`` (default 50) clients, each on its own
-thread with the default ``timeout_s`` of 1 s, ask back to back for chunks from ``python -m
-course_lib.deploy.server --kind dummy --delay-s 0.03`` (a separate process, as on a robot; 33 chunks/s at
-most, far fewer than the clients ask for). A client told "busy" waits 50 ms, as the control loop does
-before it retries; so does one that got no answer.
-
-- ``overload_clients``, ``overload_tries``: clients, and requests they sent in all;
-- ``overload_answered_fraction``, ``overload_busy_fraction``, ``overload_failed_fraction``: of the tries,
-  those answered with a chunk, those told "busy, retry" (both within the client's timeout) and those
-  neither (a timeout, a refused connection);
-- ``overload_p99_ms`` (of the answered tries' round trips) against ``overload_single_p99_ms`` (one client
-  alone, same server, before the load);
-- ``overload_after_load_ms``: the first request of a new client once the load has stopped;
-- ``overload_server_threads_peak``, ``overload_server_rss_growth_mb``: the server process during the load
-  (from ``/proc``; ``nan`` elsewhere).
+**Overload** (``--overload-seconds``, ``--overload-clients``): many clients at once against one slow server
+process; its ``overload_*`` lines are described in :mod:`course_lib.bench.deploy_overload` (and at the end of
+``--help``).
 
 **LeRobot's async inference** (``lerobot.async_inference``, gRPC), on the same ACT checkpoint:
 
@@ -73,28 +61,25 @@ without it divided by the time with it (above 1: faster), and the two times besi
 from __future__ import annotations
 
 import argparse
-import itertools
 import logging
 import os
 import pickle  # only to speak LeRobot's own wire format, to a server this process starts itself
 import tempfile
-import threading
 import time
 from collections.abc import Callable, Iterator
 from concurrent import futures
 from contextlib import contextmanager
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
-from course_lib.deploy.client import PolicyClient, ServerBusy, ServerUnavailable
+from course_lib.bench import deploy_overload
+from course_lib.deploy.client import PolicyClient
 from course_lib.deploy.grpc_transport import GrpcPolicyClient, GrpcPolicyServer
 from course_lib.deploy.policies import DummyPolicy, LeRobotChunkPolicy
 from course_lib.deploy.robot_client import run_episode
 from course_lib.deploy.robots import SimRobot
 from course_lib.deploy.server import PolicyServer
-from course_lib.deploy.server_process import start_server_process
 from course_lib.deploy.speedups import (
     act_cuda_graph_timing, act_int8_timing, lora_merge_timing, preallocated_inputs_timing, tiny_lora_vla,
 )
@@ -108,13 +93,6 @@ WARM_UP_REQUESTS = 5
 INSTRUCTION = task_for("red")
 TRANSPORTS = {"course": (PolicyServer, PolicyClient), "grpc": (GrpcPolicyServer, GrpcPolicyClient)}
 """The server and client classes of each transport."""
-OVERLOAD_DELAY_S = 0.03
-"""The overloaded dummy's compute per chunk, about a small ACT's on a CPU: 33 chunks/s for all the clients together."""
-OVERLOAD_TIMEOUT_S = 1.0
-"""Each overloading client's ``timeout_s``: ``PolicyClient``'s default."""
-OVERLOAD_RETRY_S = 0.05
-"""A client's pause after "busy" or no answer (the control loop retries after such a pause too)."""
-SINGLE_CLIENT_REQUESTS = 100
 
 
 def main(argv: list[str]) -> int:
@@ -130,7 +108,7 @@ def main(argv: list[str]) -> int:
         _report_percentiles("grpc_overhead_ms", course_overhead_ms(DummyPolicy(CHUNK_SIZE), socket_path,
                                                                    args.requests, transport="grpc")[0])
         _report_control_loop(socket_path, args)
-        _report_overload(scratch, args.overload_clients, args.overload_seconds)
+        _report_overload(scratch, args)
         checkpoint = tiny_act_checkpoint(scratch / "act")
         overhead, compute = course_overhead_ms(LeRobotChunkPolicy(checkpoint), socket_path, args.requests)
         _report_percentiles("server_overhead_act_ms", overhead)
@@ -157,6 +135,14 @@ def _report_control_loop(socket_path: Path, args: argparse.Namespace) -> None:
     _report("control_ticks", result.ticks)
     _report("control_holds", result.holds)
     _report("policy_delay_s", args.delay_s)
+
+
+def _report_overload(scratch: Path, args: argparse.Namespace) -> None:
+    """Many clients against one slow server process, asking for this benchmark's observations."""
+    requests = deploy_overload.Requests(list(observations(4)), INSTRUCTION)
+    lines = deploy_overload.overload_lines(scratch, args.overload_clients, args.overload_seconds, requests)
+    for name, value in lines.items():
+        _report(name, value)
 
 
 def _report_lerobot(checkpoint: Path, scratch: Path, requests: int) -> None:
@@ -220,105 +206,6 @@ def tiny_act_checkpoint(folder: Path) -> Path:
     for part in (get_policy_class("act")(config), preprocessor, postprocessor):
         part.save_pretrained(folder)
     return folder
-
-
-# ── Overload ────────────────────────────────────────────────────────────────────────────────
-
-
-@dataclass
-class Outcomes:
-    """What the overloading clients got: answered round trips (ms), and counts of the other outcomes."""
-
-    answered_ms: list[float] = field(default_factory=list)
-    busy: int = 0
-    failed: int = 0
-
-    @property
-    def tries(self) -> int:
-        return len(self.answered_ms) + self.busy + self.failed
-
-
-def _report_overload(scratch: Path, clients: int, seconds: float) -> None:
-    with start_server_process("dummy", socket_path=scratch / "overload.sock", min_compute_s=OVERLOAD_DELAY_S,
-                              log_dir=scratch) as server:
-        single = Outcomes()
-        _ask_until(server.socket_path, SINGLE_CLIENT_REQUESTS, float("inf"), single)
-        peak = _ProcessPeak(server.pid)
-        outcomes = overload(server.socket_path, clients, seconds)
-        peak.stop()
-        start = time.perf_counter()
-        with PolicyClient(socket_path=server.socket_path, timeout_s=60.0) as client:
-            client.infer(next(observations(1)), INSTRUCTION)
-        after_ms = 1000 * (time.perf_counter() - start)
-    tries = max(outcomes.tries, 1)
-    _report("overload_clients", clients)
-    _report("overload_tries", outcomes.tries)
-    _report("overload_answered_fraction", f"{len(outcomes.answered_ms) / tries:.3f}")
-    _report("overload_busy_fraction", f"{outcomes.busy / tries:.3f}")
-    _report("overload_failed_fraction", f"{outcomes.failed / tries:.3f}")
-    _report("overload_p99_ms", f"{np.percentile(outcomes.answered_ms, 99):.2f}" if outcomes.answered_ms else "nan")
-    _report("overload_single_p99_ms", f"{np.percentile(single.answered_ms, 99):.2f}")
-    _report("overload_after_load_ms", f"{after_ms:.1f}")
-    _report("overload_server_threads_peak", peak.threads)
-    _report("overload_server_rss_growth_mb", peak.rss_growth_mb)
-
-
-def overload(socket_path: Path, clients: int, seconds: float) -> Outcomes:
-    """``clients`` threads asking back to back for ``seconds``; what they got, all together."""
-    stop_at, each = time.monotonic() + seconds, [Outcomes() for _ in range(clients)]  # one each: no lock needed
-    threads = [threading.Thread(target=_ask_until, args=(socket_path, None, stop_at, own), daemon=True)
-               for own in each]
-    for thread in threads:
-        thread.start()
-    for thread in threads:
-        thread.join()
-    return Outcomes([ms for own in each for ms in own.answered_ms], sum(own.busy for own in each),
-                    sum(own.failed for own in each))
-
-
-def _ask_until(socket_path: Path, requests: int | None, stop_at: float, outcomes: Outcomes) -> None:
-    """One client: ``requests`` requests (``None``: any number) until ``stop_at`` (``time.monotonic()``)."""
-    with PolicyClient(socket_path=socket_path, timeout_s=OVERLOAD_TIMEOUT_S) as client:
-        for observation in itertools.islice(itertools.cycle(observations(4)), requests):
-            if time.monotonic() >= stop_at:
-                return
-            try:
-                outcomes.answered_ms.append(client.infer(observation, INSTRUCTION).round_trip_ms)
-                continue
-            except ServerBusy:
-                outcomes.busy += 1
-            except ServerUnavailable:
-                outcomes.failed += 1
-            time.sleep(OVERLOAD_RETRY_S)
-
-
-class _ProcessPeak:
-    """The most threads, and the growth of resident memory, of process ``pid`` until :meth:`stop` (Linux)."""
-
-    def __init__(self, pid: int):
-        self.status = Path(f"/proc/{pid}/status")
-        self.threads: int | str = "nan"
-        self.rss_growth_mb: float | str = "nan"
-        if not self.status.exists():
-            return
-        self._rss_start_kb, self.threads, self._stopping = self._read()[1], 0, threading.Event()
-        self._thread = threading.Thread(target=self._watch, daemon=True)
-        self._thread.start()
-
-    def stop(self) -> None:
-        if self.status.exists():
-            self._stopping.set()
-            self._thread.join()
-            self.rss_growth_mb = f"{(self._read()[1] - self._rss_start_kb) / 1024:.1f}"
-
-    def _watch(self) -> None:
-        while not self._stopping.wait(0.05):
-            self.threads = max(self.threads, self._read()[0])
-
-    def _read(self) -> tuple[int, int]:
-        """The process's threads and resident memory (kB)."""
-        fields = dict(line.split(":", 1) for line in self.status.read_text().splitlines())
-        return int(fields["Threads"]), int(fields["VmRSS"].split()[0])
 
 
 # ── LeRobot's async inference ───────────────────────────────────────────────────────────────
@@ -459,7 +346,7 @@ def _report_percentiles(name: str, values_ms: np.ndarray) -> None:
 
 def _parse(argv: list[str]) -> argparse.Namespace:
     parser = argparse.ArgumentParser(prog="python -m course_lib.bench deploy", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+                                     epilog=deploy_overload.__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--requests", type=int, default=500, help="timed requests per transport")
     parser.add_argument("--seconds", type=float, default=10.0, help="length of the control-loop run")
     parser.add_argument("--delay-s", type=float, default=0.08, help="the dummy policy's seconds per chunk in "

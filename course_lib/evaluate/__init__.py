@@ -9,7 +9,11 @@
 - :mod:`~course_lib.evaluate.offline`: action error on held-out dataset episodes, every frame, against success;
 - :mod:`~course_lib.evaluate.latency`: is each control step fast enough for 30 Hz (the worst one too)?
 - :mod:`~course_lib.evaluate.outcomes`: judging trials on a real arm: a CSV trial log and its buttons;
+- :mod:`~course_lib.evaluate.suites`: the expert and random reference policies, and a suite's policy by name;
 - :mod:`~course_lib.evaluate.plots`; :mod:`~course_lib.evaluate.command` (``python -m course_lib.evaluate``).
+
+The seeded scenes and suites every evaluation runs on are :mod:`course_lib.scenes`, below this package,
+:mod:`course_lib.rollout` and the VLA study alike.
 
 Everything the course imports from ``course_lib.evaluate`` is re-exported here. Nothing here imports
 torch, LeRobot or MuJoCo: ``--help`` must stay instant.
@@ -41,7 +45,6 @@ from course_lib.evaluate.paired import PairedComparison, mcnemar_exact, paired_c
 from course_lib.evaluate.plots import plot_failure_modes, plot_first_close, plot_success_rates
 from course_lib.evaluate.stats import EvalResult, wilson_interval
 from course_lib.evaluate.success_rate import (
-    DEFAULT_START_SEED,
     check_episode_counts,
     env_config_for,
     episode_frames,
@@ -50,6 +53,7 @@ from course_lib.evaluate.success_rate import (
     first_episode_camera,
     per_step_bars_hidden,
 )
+from course_lib.scenes import DEFAULT_START_SEED
 
 __all__ = [
     "CHECKPOINT_LINKS", "DEFAULT_START_SEED", "FAILURE_MODES", "PRETRAINED_MODEL_DIR", "RUN_FILE", "EvalResult",

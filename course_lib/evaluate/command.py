@@ -15,8 +15,9 @@ from course_lib import cli
 from course_lib.evaluate.checkpoints import is_vla_run, resolve_checkpoint
 from course_lib.evaluate.failures import count_failures
 from course_lib.evaluate.language import read_instructions
-from course_lib.evaluate.suites import SUITES, read_positions, suite_policy, suite_scenes
-from course_lib.evaluate.success_rate import DEFAULT_START_SEED, evaluate
+from course_lib.evaluate.success_rate import evaluate
+from course_lib.evaluate.suites import suite_policy
+from course_lib.scenes import DEFAULT_START_SEED, SUITES, read_positions, suite_scenes
 
 
 def _parser():

@@ -20,11 +20,10 @@ import numpy as np
 
 from course_lib.evaluate.checkpoints import is_vla_run, load_policy
 from course_lib.evaluate.stats import EvalResult, wilson_interval
+from course_lib.scenes import DEFAULT_START_SEED
 
 # LeRobot, torch and the simulator are imported inside the functions that use them: importing them
 # takes 10-15 s, which `python -m course_lib.evaluate --help` or a mistyped argument should not wait for.
-
-DEFAULT_START_SEED = 10_000
 
 
 def check_episode_counts(n_episodes: int, n_videos: int = 0) -> None:

@@ -26,12 +26,12 @@ def reachable_outline(points: int = 60) -> np.ndarray:
 def plot_table_frame(positions: list[tuple[float, float]] | None = None):
     """Top view of the table: the frame's axes, where cubes may lie, the bin, the camera, and ``positions``.
 
-    ``positions`` default to the ``spatial`` suite's own (``suites.EDGE_POSITIONS``).
+    ``positions`` default to the ``spatial`` suite's own (``course_lib.scenes.EDGE_POSITIONS``).
     """
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
-    from course_lib.evaluate.suites import EDGE_POSITIONS
+    from course_lib.scenes import EDGE_POSITIONS
     from course_lib.sim import SO100Sim
     from course_lib.sim.scene import BIN_CLEARANCE
 

@@ -24,10 +24,10 @@ from typing import Any
 from course_lib import cli
 from course_lib.config import DATA_DIR, CourseConfig, load_config
 from course_lib.record import ensure_recorded
+from course_lib.scenes import grounding_scenes, held_out_scenes, pretraining_scenes
 from course_lib.smolvla.backbone import BACKBONE_PLACEHOLDER, SHIPPED_BACKBONE
 from course_lib.vla.datasets import finetuning_config, pretraining_config
-from course_lib.vla.study import (STUDY_SIZES as VLA_STUDY_SIZES, grounding_scenes, held_out_scenes, load_results,
-                                  outcome_summary, pretraining_scenes, run_dir)
+from course_lib.vla.study import STUDY_SIZES as VLA_STUDY_SIZES, load_results, outcome_summary, run_dir
 from course_lib.vla.study import results_path as vla_results_path
 
 SHIPPED_BASE = DATA_DIR / "smolvla_base"

@@ -8,7 +8,8 @@ are printed as ``name=value`` lines, e.g. ``lora_n25_success_rate=…``.
 
 The evaluation scenes: held-out task = the green cube with one other cube beside it (seeds from
 ``DEFAULT_START_SEED``); forgetting = the pretraining colours in turn; grounding = a green and a
-second cube on the table, each named in turn, on the same seeds.
+second cube on the table, each named in turn, on the same seeds (:mod:`course_lib.scenes` defines them, so
+the evaluation suites share them; they are re-exported here).
 """
 
 from __future__ import annotations
@@ -20,10 +21,10 @@ from pathlib import Path
 
 from course_lib import cli
 from course_lib.config import DATA_DIR, CourseConfig, load_config
-from course_lib.evaluate import DEFAULT_START_SEED
 from course_lib.evaluate.failures import count_failures
 from course_lib.record import ensure_recorded
-from course_lib.rollout import EpisodeOutcome, Scene, run_episodes, summarize
+from course_lib.rollout import EpisodeOutcome, run_episodes, summarize
+from course_lib.scenes import Scene, grounding_scenes, held_out_scenes, pretraining_scenes
 from course_lib.vla.base import BaseModelConfig
 from course_lib.vla.datasets import HELD_OUT_COLOR, PRETRAIN_COLORS, finetuning_config, pretraining_config
 
@@ -294,24 +295,6 @@ def train_act(course: CourseConfig, demos: int):
     config = preset(course.scale, "act", finetuning_config(course, demos).root, run_dir(course, f"act_green_n{demos}"),
                     features=CAMERA_FEATURES, steps=STUDY_SIZES[course.scale].act_steps, threads=1)
     return train(config)
-
-
-def held_out_scenes(n: int) -> list[Scene]:
-    return [Scene(DEFAULT_START_SEED + i, HELD_OUT_COLOR) for i in range(n)]
-
-
-def pretraining_scenes(n: int) -> list[Scene]:
-    return [Scene(DEFAULT_START_SEED + i, PRETRAIN_COLORS[i % len(PRETRAIN_COLORS)]) for i in range(n)]
-
-
-def grounding_scenes(n: int, named: str) -> list[Scene]:
-    """Green and a pretraining colour on the table (the same pair for both instructions), ``named`` the target."""
-    scenes = []
-    for i in range(n):
-        other = PRETRAIN_COLORS[i % len(PRETRAIN_COLORS)]
-        cubes = (HELD_OUT_COLOR, other)
-        scenes.append(Scene(DEFAULT_START_SEED + i, HELD_OUT_COLOR if named == "held_out" else other, cubes))
-    return scenes
 
 
 def outcome_summary(outcomes: list[EpisodeOutcome], wall_s: float) -> dict:

@@ -24,25 +24,55 @@ import socketserver
 import threading
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, Protocol
 
 from course_lib.sim.feetech import SimServo
 from course_lib.sim.rig.arms import Arm
 from course_lib.sim.rig.protocol import read_message, write_message
 from course_lib.sim.units import MOTOR_NAMES
 
-if TYPE_CHECKING:  # the server imports this module to serve its socket
-    from course_lib.sim.rig.server import Rig
+if TYPE_CHECKING:
+    import numpy as np
+
+    from course_lib.sim.rig.expert_leader import ExpertLeader, RigScene
+    from course_lib.sim.rig.settings import RigSettings
 
 MAX_SOCKET_PATH_BYTES = 107  # sockaddr_un holds 108 bytes, the last one a NUL
 
 Reply = dict[str, Any] | tuple[dict[str, Any], bytes]
 
 
+class Renderer(Protocol):
+    """Draws one ``(height, width, 3)`` frame of ``camera`` as the scene is now (``server.SnapshotRenderer``)."""
+
+    def render(self, camera: str, height: int, width: int) -> np.ndarray: ...
+
+
+class RunningRig(Protocol):
+    """What the commands read and change on the rig; :class:`course_lib.sim.rig.server.Rig` is the one there is.
+
+    Named here rather than imported: the server imports this module to serve its socket, so the socket
+    must not import the server back (an import circle).
+    """
+
+    lock: threading.Lock
+    stopping: threading.Event
+    settings: RigSettings
+    renderer: Renderer
+    scene: RigScene
+    expert: ExpertLeader
+    arms: dict[str, Arm]
+    servos: dict[str, list[SimServo]]
+
+    def status(self) -> dict[str, Any]: ...
+
+    def set_leader_mode(self, mode: str) -> None: ...
+
+
 class Commands:
     """What each command does to the rig; every method's keyword arguments are the request's fields."""
 
-    def __init__(self, rig: Rig):
+    def __init__(self, rig: RunningRig):
         self.rig = rig
         self.table: dict[str, Callable[..., Reply]] = {
             "status": self.status, "truth": self.truth, "hand": self.hand, "frame": self.frame,
@@ -152,7 +182,7 @@ class ControlServer(socketserver.ThreadingMixIn, socketserver.UnixStreamServer):
 
     daemon_threads = True  # a client that never hangs up must not keep the rig from exiting
 
-    def __init__(self, path: Path, rig: Rig):
+    def __init__(self, path: Path, rig: RunningRig):
         if len(os.fsencode(path)) > MAX_SOCKET_PATH_BYTES:
             raise ValueError(
                 f"the control socket's path {path} is longer than a Unix socket allows "
