@@ -17,21 +17,10 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1] / "course_lib"  # read, not imported
 
-# Cycles that exist today, each a set of modules that import one another (directly or through the
-# others). They are being removed by other work; a cycle found must lie inside one of these.
-# Shrinking or removing one passes; a new cycle, or a new module joining one of these, fails.
-KNOWN_CYCLES = [
-    # Evaluation runs rollouts (rollout imports evaluate's EvalResult and load_policy), and the
-    # grounding suite borrows the VLA study's scenes, which evaluate and roll out policies.
-    {"course_lib.evaluate", "course_lib.evaluate.command", "course_lib.evaluate.latency",
-     "course_lib.evaluate.success_rate", "course_lib.evaluate.suites", "course_lib.rollout", "course_lib.vla.study"},
-    # The simulated rig: the server runs the control socket, whose handlers name the server's Rig
-    # (an import under TYPE_CHECKING).
-    {"course_lib.sim.rig.server", "course_lib.sim.rig.control"},
-    # VLA training saves checkpoints, whose loading names the training config; the VLM pretraining
-    # reuses training's learning rate and the checkpoints' defaults, and the checkpoints load the VLM.
-    {"course_lib.vla.train", "course_lib.vla.checkpoints", "course_lib.vla.vlm"},
-]
+# Cycles tolerated, each a set of modules that import one another (directly or through the others);
+# a cycle found must lie inside one of these. None is left: every cycle is a failure.
+KNOWN_CYCLES: list[set[str]] = []
+
 
 def module_name(path: Path) -> str:
     parts = path.relative_to(ROOT.parent).with_suffix("").parts
@@ -143,3 +132,23 @@ def test_the_stage_packages_are_in_no_cycle():
     involved = [sorted(cycle) for cycle in cycles(import_graph())
                 if any(module == stage or module.startswith(stage + ".") for module in cycle for stage in stages)]
     assert not involved, involved
+
+
+def reachable(graph: dict[str, set[str]], start: str) -> set[str]:
+    """Every module ``start`` imports, directly or through others."""
+    seen, todo = set(), [start]
+    while todo:
+        for module in graph[todo.pop()] - seen:
+            seen.add(module)
+            todo.append(module)
+    return seen
+
+
+def test_scenes_and_statistics_lie_below_what_runs_them():
+    """What a seeded episode is, and how sure a rate is, must not depend on the code that runs episodes."""
+    graph = import_graph()
+    runners = {"course_lib.rollout", "course_lib.evaluate", "course_lib.evaluate.success_rate",
+               "course_lib.evaluate.suites", "course_lib.evaluate.command", "course_lib.vla.study",
+               "course_lib.smolvla.study"}
+    assert not reachable(graph, "course_lib.scenes") & runners
+    assert graph["course_lib.evaluate.stats"] == graph["course_lib.evaluate.paired"] == set()

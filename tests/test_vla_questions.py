@@ -7,7 +7,7 @@ import pytest
 import torch
 
 from course_lib.vla import data as vla_data
-from course_lib.vla import train as vla_train
+from course_lib.vla.checkpoints import CONFIG_FILE
 from course_lib.vla.base import (BaseModelConfig, build_base_model, build_processor, instruction_corpus,
                                  train_text_tokenizer)
 from course_lib.vla.data import VLAFrames
@@ -84,4 +84,4 @@ def test_questions_are_asked_in_pretraining_only_when_positions_are_known(tmp_pa
                             val_fraction=0.5)
     result = train_vla(config, progress=False)
     assert bool(result.val_where_mm) is asked
-    assert vla_train.CONFIG_FILE in {p.name for p in (tmp_path / "run").iterdir()}
+    assert CONFIG_FILE in {p.name for p in (tmp_path / "run").iterdir()}

@@ -13,7 +13,7 @@ import torch
 from course_lib.vla import data as vla_data
 from course_lib.vla import train as vla_train
 from course_lib.vla.base import BaseModelConfig
-from course_lib.vla.checkpoints import CONFIG_FILE, check_resumable
+from course_lib.vla.checkpoints import CONFIG_FILE, TRAINING_STATE_FILE, check_resumable
 from course_lib.vla.data import VLAFrames, action_chunks, load_frames, resize_frames, split_by_episode
 from course_lib.vla.plots import plot_vla_losses
 from course_lib.vla.policy import VLAPolicy
@@ -200,7 +200,7 @@ def test_resume_continues_from_the_saved_step_with_the_optimizer(good_root, cach
         train_vla(config, progress=False)
     monkeypatch.setattr(Run, "train_step", original_step)
 
-    saved = torch.load(config.output_dir / "last" / vla_train.TRAINING_STATE_FILE, weights_only=True)
+    saved = torch.load(config.output_dir / "last" / TRAINING_STATE_FILE, weights_only=True)
     run = Run(config, progress=False)
     assert run.step == 10
     restored = run.optimizer.state_dict()["state"]

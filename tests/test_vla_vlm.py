@@ -136,6 +136,32 @@ def test_a_run_saved_before_the_seeing_head_resumes_only_without_it(small_shards
     assert train_vlm(vlm_config(tmp_path / "vlm", seeing_weight=0.0), progress=False).step == 6
 
 
+def test_the_tower_learns_alone_first_then_the_language_model_joins(small_shards, tmp_path):
+    def saved_weights():
+        model, _ = load_vlm(tmp_path / "vlm" / "last")
+        return (model.model.language_model.layers[0].self_attn.q_proj.weight.clone(),
+                next(model.model.vision_tower.parameters()).clone())
+
+    one_step = vlm_config(tmp_path / "vlm", tower_steps=3, max_minutes=1e-9)  # each call trains one step
+    first = train_vlm(one_step, progress=False)
+    language_1, tower_1 = saved_weights()
+    train_vlm(one_step, progress=False)
+    language_2, tower_2 = saved_weights()
+    assert torch.equal(language_1, language_2), "the language model must not move while the tower learns alone"
+    assert not torch.equal(tower_1, tower_2)
+    assert "seeing_mm_mean" in first.history[-1] and "where_mm_mean" not in first.history[-1]
+    finished = train_vlm(vlm_config(tmp_path / "vlm", tower_steps=3), progress=False)
+    assert not torch.equal(saved_weights()[0], language_2)
+    assert [h["step"] for h in finished.history if "where_mm_mean" in h] == [6] and finished.best_step == 6
+
+
+@pytest.mark.parametrize("settings, problem", [(dict(tower_steps=6), "below steps"),
+                                                (dict(tower_steps=2, seeing_weight=0.0), "seeing_weight")])
+def test_a_tower_phase_that_cannot_work_is_refused(tmp_path, settings, problem):
+    with pytest.raises(ValueError, match=problem):
+        vlm_config(tmp_path / "vlm", **settings)
+
+
 def test_the_seeing_head_learns_from_present_targets_only(scenes):
     from course_lib.vla.seeing import TARGETS, SeeingHead, normalised_targets, seeing_loss, to_metres
 
@@ -209,6 +235,61 @@ def test_an_oft_run_and_its_lora_fine_tune_act_in_one_pass(good_root, tmp_path):
     actions = policy.act(observations, ["pick the red cube and place it in the bin"] * 2)
     assert actions.shape == (2, 6) and np.isfinite(actions).all()
     assert policy.generation_calls == 1 and len(policy.queues[0]) == policy.chunk_size - 1
+
+
+@pytest.fixture
+def frames_with_cube_places(monkeypatch):
+    """Datasets loaded as if recorded with privileged_state: each episode's cube at its own place."""
+    from course_lib.vla import data
+
+    real = data.load_frames
+
+    def load_frames(*args, **kwargs):
+        frames = real(*args, **kwargs)
+        frames.cube_xy = np.stack([0.10 + 0.01 * frames.episode, 0.05 - 0.01 * frames.episode], 1).astype(np.float32)
+        return frames
+
+    monkeypatch.setattr(data, "load_frames", load_frames)
+
+
+def test_a_look_first_head_starts_as_its_base_and_reads_the_models_own_answer(good_root, tmp_path,
+                                                                             frames_with_cube_places, monkeypatch):
+    from course_lib.vla import look_first
+    from course_lib.vla.oft import OFTHead, with_cue
+
+    head, hidden = OFTHead(8), torch.randn(3, 5, 8)
+    grown = with_cue(head, 2)
+    assert torch.allclose(grown(hidden, torch.randn(3, 2)), head(hidden), atol=1e-6), "a new cue changes nothing at first"
+    with pytest.raises(ValueError, match="cue of 2"):
+        grown(hidden)
+    settings = dict(dataset_roots=[good_root], head="oft", model=TINY, steps=3, batch_size=4, eval_every=3,
+                    warmup_steps=1, lr=3e-3, max_val_frames=8, cache_dir=tmp_path / "frames")
+    base = train_vla(VLATrainConfig(output_dir=tmp_path / "oft", regime="pretrain", **settings), progress=False)
+    looking = train_vla(VLATrainConfig(output_dir=tmp_path / "look", regime="full", base_dir=base.best_dir,
+                                       look_first=True, **settings), progress=False)
+    assert looking.val_where_mm, "a look-first fine-tune keeps answering where the cube is"
+    asked = []
+    monkeypatch.setattr(look_first, "ask_where", lambda model, processor, images, colours: asked.append(colours)
+                        or np.zeros((len(colours), 2)))
+    policy = VLAPolicy.from_folder(looking.output_dir)
+    assert policy.head.cue_dim == 2
+    policy.reset(2)
+    observations = {"front": np.zeros((2, 96, 128, 3), np.uint8), "state": np.zeros((2, 6), np.float32)}
+    actions = policy.act(observations, ["pick the red cube and place it in the bin",
+                                        "pick the blue cube and place it in the bin"])
+    assert asked == [["red", "blue"]] and np.isfinite(actions).all()
+    with pytest.raises(ValueError, match="names no cube of a colour it knows"):
+        policy.reset(1)
+        policy.act({"front": observations["front"][:1], "state": observations["state"][:1]}, ["tidy the table"])
+
+
+def test_look_first_needs_the_oft_head_and_recorded_cube_places(good_root, tmp_path):
+    with pytest.raises(ValueError, match="--head oft"):
+        VLATrainConfig(output_dir=tmp_path / "a", regime="pretrain", dataset_roots=[good_root], look_first=True)
+    config = VLATrainConfig(output_dir=tmp_path / "b", regime="pretrain", dataset_roots=[good_root], head="oft",
+                            look_first=True, model=TINY, steps=1, cache_dir=tmp_path / "frames")
+    with pytest.raises(ValueError, match="privileged_state"):
+        train_vla(config, progress=False)
 
 
 # ── Proprioception ──────────────────────────────────────────────────────────────────────────

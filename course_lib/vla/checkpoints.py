@@ -19,12 +19,11 @@ import numpy as np
 from course_lib.vla.action_tokenizer import ActionTokenizer, save_tokenizers
 from course_lib.vla.base import BaseModelConfig
 
+from course_lib.vla.train_config import FRESH_REGIMES, saved_with_defaults  # noqa: F401  (names kept here)
+
 if TYPE_CHECKING:
     from course_lib.vla.data import VLAFrames
-    from course_lib.vla.train import VLATrainConfig
-
-FRESH_REGIMES = ("pretrain", "scratch")
-"""Regimes that build a new model (and new tokenizers) instead of loading ``base_dir``."""
+    from course_lib.vla.train_config import VLATrainConfig
 CONFIG_FILE = "train_config.json"
 PROGRESS_FILE = "progress.json"
 RUN_FILE = "vla_run.json"
@@ -101,6 +100,7 @@ def save_model(folder: Path, config: VLATrainConfig, model_config: BaseModelConf
     partial = folder.with_name(folder.name + ".partial")
     shutil.rmtree(partial, ignore_errors=True)
     run_info = {"regime": config.regime, "step": step, "chunk_size": config.chunk_size, "head": config.head,
+                "look_first": config.look_first,
                 "shows_state": config.state_dropout < 1,
                 "max_text_tokens": model_config.max_text_tokens, "image_size": model_config.image_size,
                 "camera": config.camera, **base_location(config.base_dir, folder)}
@@ -145,19 +145,6 @@ def default_settings(config: VLATrainConfig) -> dict:
     so the run still resumes as long as it would have learned the same thing.
     """
     return type(config)(**{name: getattr(config, name) for name in RUN_IDENTITY}).to_json()
-
-
-def saved_with_defaults(saved_path: Path, defaults: dict) -> dict:
-    """The settings saved at ``saved_path``, with any setting added since (nested ones too) at its default.
-
-    A run saved by an older course version lacks those settings; taking the defaults lets it resume as long
-    as it would have learned the same thing. The VLA trainer and the VLM stage both check resumes with it.
-    """
-    saved = {**defaults, **json.loads(Path(saved_path).read_text())}
-    for name, value in defaults.items():  # nested settings (the model's sizes, LoRA's) gain fields too
-        if isinstance(value, dict) and isinstance(saved[name], dict):
-            saved[name] = {**value, **saved[name]}
-    return saved
 
 
 def check_resumable(config: VLATrainConfig) -> None:

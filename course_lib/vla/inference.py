@@ -1,16 +1,6 @@
-"""Greedy action decoding: the model writes ``chunk_size * 6`` action tokens, we turn them back into joints.
+"""From frames, instructions and joint states to actions: the prompt, then greedy tokens or one OFT pass.
 
-Two choices worth knowing:
-
-* Logits outside the 256 action ids are masked to ``-inf`` before the argmax. A half-trained model may
-  prefer ``</s>`` or a word; one such token would leave a hole in the action chunk (or crash the decoder),
-  and on a robot "no number" is not an option. Restricting the choice makes every output a valid action.
-* A KV cache: the prompt (image patches + text) goes through the model once, then each new token only
-  attends to the cached keys/values. Upstream OpenVLA under transformers 5 silently drops the image when
-  the cache is used (openvla/openvla#346); for this LLaVA the test suite checks that cached and uncached
-  decoding give identical tokens.
-
-Works with a plain, a PEFT-wrapped or a merged model: all three take the same ``forward`` arguments.
+The decoding itself (number tokens only, with a KV cache) is :mod:`course_lib.vla.decoding`.
 """
 
 from __future__ import annotations
@@ -20,6 +10,7 @@ import torch
 from transformers import LlavaProcessor
 
 from course_lib.vla.action_tokenizer import ActionTokenizer
+from course_lib.vla.decoding import generate_action_tokens
 from course_lib.vla.prompt import build_batch
 
 
@@ -28,38 +19,6 @@ def _check_states(states: np.ndarray) -> np.ndarray:
     if not np.isfinite(states).all():
         raise ValueError("state contains NaN or inf; check the robot's joint readings (a disconnected motor?) before asking the policy.")
     return states
-
-
-def _action_only(logits: torch.Tensor, action_tok: ActionTokenizer) -> torch.Tensor:
-    """Greedy choice among the action ids only; returns token ids ``(B,)``."""
-    first, last = action_tok.token_range
-    return logits[:, first:last + 1].argmax(dim=-1) + first
-
-
-@torch.no_grad()
-def generate_action_tokens(model: torch.nn.Module, batch: dict[str, torch.Tensor], action_tok: ActionTokenizer,
-                           n_tokens: int, use_cache: bool = True) -> torch.Tensor:
-    """Greedy decoding of ``n_tokens`` action tokens after the prompt in ``batch``; ``(B, n_tokens)`` ids.
-
-    ``use_cache=False`` reruns the whole sequence each step: slower, used to check the cached path.
-    """
-    input_ids, attention_mask = batch["input_ids"], batch["attention_mask"]
-    pixel_values = batch["pixel_values"]
-    output = model(input_ids=input_ids, attention_mask=attention_mask, pixel_values=pixel_values, use_cache=use_cache)
-    chosen = []
-    for step in range(n_tokens):
-        token = _action_only(output.logits[:, -1].float(), action_tok)
-        chosen.append(token)
-        if step == n_tokens - 1:
-            break
-        attention_mask = torch.cat([attention_mask, attention_mask.new_ones(len(token), 1)], dim=1)
-        if use_cache:
-            output = model(input_ids=token[:, None], attention_mask=attention_mask,
-                           past_key_values=output.past_key_values, use_cache=True)
-        else:
-            input_ids = torch.cat([input_ids, token[:, None]], dim=1)
-            output = model(input_ids=input_ids, attention_mask=attention_mask, pixel_values=pixel_values, use_cache=False)
-    return torch.stack(chosen, dim=1)
 
 
 def prompt_batch(model: torch.nn.Module, processor: LlavaProcessor, state_tok: ActionTokenizer,
@@ -96,13 +55,19 @@ def generate_actions(model: torch.nn.Module, processor: LlavaProcessor, state_to
 def generate_oft_actions(model: torch.nn.Module, head, processor: LlavaProcessor, state_tok: ActionTokenizer,
                          action_tok: ActionTokenizer, images: np.ndarray, instructions: list[str], states: np.ndarray,
                          chunk_size: int, max_text_tokens: int = 64, shows_state: bool = True) -> np.ndarray:
-    """Like :func:`generate_actions`, through an OFT head (:mod:`course_lib.vla.oft`): one pass, no decoding loop."""
+    """Like :func:`generate_actions`, through an OFT head (:mod:`course_lib.vla.oft`): one pass, no decoding loop.
+
+    A look-first head (one that reads a cue) gets the model's own answer to "where is the named cube?" first.
+    """
+    from course_lib.vla.look_first import answered_cue
     from course_lib.vla.oft import generate_chunk
 
     batch = prompt_batch(model, processor, state_tok, action_tok, images, instructions, states, max_text_tokens,
                          shows_state)
-    head = head.to(next(model.parameters()).device)
-    return generate_chunk(model, head, batch, chunk_size, processor.tokenizer.pad_token_id, action_tok)
+    device = next(model.parameters()).device
+    head = head.to(device)
+    cue = answered_cue(model, processor, images, instructions).to(device) if head.cue_dim else None
+    return generate_chunk(model, head, batch, chunk_size, processor.tokenizer.pad_token_id, action_tok, cue)
 
 
 def predict_action(model: torch.nn.Module, processor: LlavaProcessor, state_tok: ActionTokenizer,

@@ -123,7 +123,7 @@ def build_question_batch(processor, images: np.ndarray, colours: list[str],
 
 def ask_where(model, processor, images: np.ndarray, colours: list[str]) -> np.ndarray:
     """The model's answer, (B, 2) metres: where it sees each named cube (greedy, number tokens only)."""
-    from course_lib.vla.inference import generate_action_tokens
+    from course_lib.vla.decoding import generate_action_tokens
 
     position_tok = position_tokenizer(len(processor.tokenizer))
     batch = build_question_batch(processor, images, colours)

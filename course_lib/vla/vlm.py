@@ -30,7 +30,10 @@ from pathlib import Path
 import numpy as np
 
 from course_lib import cli
-from course_lib.vla.base import COLOURS, BaseModelConfig
+from course_lib.checks import require_at_least
+from course_lib.vla.base import BaseModelConfig
+from course_lib.vla.vision_report import (  # noqa: F401  (the stage's measures, importable from here too)
+    average_answer_mm, localisation_errors_mm, model_images, vision_report, where_answers)
 
 log = logging.getLogger(__name__)
 
@@ -55,6 +58,10 @@ class VLMStageConfig:
     seeing_weight: float = 10.0
     """Weight of the tower's own localisation loss (:mod:`course_lib.vla.seeing`); 0 trains on answers only.
     At 1 the answers' gradients drowned it: 100 mm at step 500, where the tower trained alone was at 60 mm."""
+    tower_steps: int = 0
+    """Steps at the start in which only the tower, its projector and the seeing head learn, on the seeing loss
+    alone and without image shifts (no language-model pass, about three times cheaper): see first, then talk,
+    as SigLIP is trained before any language model reads it. 0 trains everything together from the start."""
     scene_passes: int = 4
     """Times each rendered scene is used on average (with a ±4 px shift each time): 6000 steps of 32 at 4
     passes draw 48 shards, 48,000 different scenes."""
@@ -69,9 +76,12 @@ class VLMStageConfig:
     def __post_init__(self) -> None:
         self.output_dir = Path(self.output_dir)
         self.render_cache = None if self.render_cache is None else Path(self.render_cache)
-        for name in ("steps", "batch_size", "scene_passes", "eval_every", "eval_scenes"):
-            if getattr(self, name) < 1:
-                raise ValueError(f"{name} must be at least 1, got {getattr(self, name)}.")
+        require_at_least(self, ("steps", "batch_size", "scene_passes", "eval_every", "eval_scenes"))
+        if not 0 <= self.tower_steps < self.steps:
+            raise ValueError(f"tower_steps must be at least 0 and below steps={self.steps}, got {self.tower_steps}.")
+        if self.tower_steps and not self.seeing_weight:
+            raise ValueError("tower_steps trains the tower on the seeing loss, which seeing_weight=0 turns off; "
+                             "set seeing_weight above 0 or tower_steps=0.")
         if not self.lr > 0:
             raise ValueError(f"lr must be positive, got {self.lr}.")
 
@@ -88,105 +98,6 @@ class VLMStageConfig:
     def to_json(self) -> dict:
         values = {**asdict(self), "model": self.model.to_dict()}
         return json.loads(json.dumps(values, default=str))
-
-
-# ── Measuring what it sees ──────────────────────────────────────────────────────────────────
-
-
-def model_images(processor, images: np.ndarray) -> np.ndarray:
-    """Renders resized to the model's input, with the function the datasets and the policy use."""
-    from course_lib.vla.data import resize_frames
-
-    return resize_frames(images, processor.image_processor.size["height"])
-
-
-def where_answers(model, processor, images: np.ndarray, renders, batch_size: int = 64) -> np.ndarray:
-    """(N, 5, 2) the model's answer to "where is the <colour> cube?" for every cube in each scene; NaN where absent."""
-    from course_lib.vla.questions import ask_where
-
-    answers = np.full(renders.cube_xy.shape, np.nan)
-    scenes, colours = np.nonzero(np.isfinite(renders.cube_xy[..., 0]))
-    for start in range(0, len(scenes), batch_size):
-        rows, cols = scenes[start:start + batch_size], colours[start:start + batch_size]
-        answers[rows, cols] = ask_where(model, processor, images[rows], [COLOURS[c] for c in cols])
-    return answers
-
-
-def localisation_errors_mm(model, processor, images: np.ndarray, renders) -> np.ndarray:
-    """(N, 5) distance (mm) between each answer of :func:`where_answers` and the cube; NaN where absent."""
-    answers = where_answers(model, processor, images, renders)
-    return 1000 * np.linalg.norm(answers - renders.cube_xy, axis=-1)
-
-
-def answer_accuracy(model, processor, images: np.ndarray, renders, kind: str) -> float:
-    """Share of scenes where the greedy answer to a ``kind`` question ("open", "in_bin", "colours") is exactly right.
-
-    One scene at a time: answers differ in length, and a hundred short generations take a second or two.
-    """
-    import torch
-
-    from course_lib.vla.prompt import pixel_values_from_frames
-    from course_lib.vla.questions import scene_question
-
-    rng = np.random.default_rng(0)  # which cube an in_bin question names: the same every evaluation
-    model.eval()
-    right = 0
-    for index in range(len(renders)):
-        prompt, answer = scene_question(processor, renders, index, kind, rng)
-        tokens = torch.tensor([prompt])
-        with torch.no_grad():
-            out = model.generate(input_ids=tokens, attention_mask=torch.ones_like(tokens), do_sample=False,
-                                 pixel_values=pixel_values_from_frames(processor, images[index:index + 1]),
-                                 max_new_tokens=len(answer))
-        right += out[0, len(prompt):].tolist() == answer
-    return right / len(renders)
-
-
-def average_answer_mm(renders) -> float:
-    """Error (mm) of a model that always answers the average cube position: what "not looking" scores."""
-    positions = renders.cube_xy.reshape(-1, 2)
-    positions = positions[np.isfinite(positions[:, 0])]
-    return float(1000 * np.linalg.norm(positions - positions.mean(axis=0), axis=1).mean())
-
-
-def vision_report(model, processor, renders, accuracy_scenes: int = 100, seeing_head=None) -> dict:
-    """What the model sees on ``renders``: localisation error per colour (mean, p90) and answer accuracies.
-
-    With the stage's ``seeing_head``, also how far the tower itself points from each cube and the gripper.
-    """
-    images = model_images(processor, renders.images)
-    errors = localisation_errors_mm(model, processor, images, renders)
-    found = errors[np.isfinite(errors)]
-    report = {"where_mm_mean": float(found.mean()), "where_mm_p90": float(np.quantile(found, 0.9)),
-              "where_mm_by_colour": {c: _mean_of_finite(errors[:, i]) for i, c in enumerate(COLOURS)},
-              "average_answer_mm": average_answer_mm(renders), "scenes": len(renders)}
-    if seeing_head is not None:
-        report.update(_seeing_report(model, processor, seeing_head, images, renders))
-    subset = _first(renders, accuracy_scenes)
-    for kind in ("open", "in_bin", "colours"):
-        report[f"{kind}_accuracy"] = answer_accuracy(model, processor, images[:len(subset)], subset, kind)
-    return report
-
-
-def _seeing_report(model, processor, seeing_head, images: np.ndarray, renders) -> dict:
-    from course_lib.vla.seeing import TARGETS, seeing_errors_mm
-
-    errors = seeing_errors_mm(model, processor, seeing_head, images, renders)
-    cubes = errors[:, :len(COLOURS)]
-    return {"seeing_mm_mean": float(cubes[np.isfinite(cubes)].mean()),
-            "seeing_mm_by_target": {t: _mean_of_finite(errors[:, i]) for i, t in enumerate(TARGETS)}}
-
-
-def _mean_of_finite(values: np.ndarray) -> float:
-    """Mean over the scenes that hold this colour; NaN when none does."""
-    found = values[np.isfinite(values)]
-    return float(found.mean()) if len(found) else math.nan
-
-
-def _first(renders, n: int):
-    from course_lib.vla.renders import Renders
-
-    return Renders(**{name: value[:n] for name, value in vars(renders).items()})
 
 
 # ── The run ─────────────────────────────────────────────────────────────────────────────────
@@ -261,9 +172,9 @@ class VLMRun:
     def check_same_config(self) -> None:
         """Refuse to resume with other settings; a setting added since the run was saved takes the value that
         reproduces that run (no seeing head: it came later)."""
-        from course_lib.vla.checkpoints import saved_with_defaults
+        from course_lib.vla.train_config import saved_with_defaults
 
-        before_the_setting = VLMStageConfig(output_dir=self.config.output_dir, seeing_weight=0.0)
+        before_the_setting = VLMStageConfig(output_dir=self.config.output_dir, seeing_weight=0.0, tower_steps=0)
         saved = saved_with_defaults(self.config.output_dir / "vlm_config.json", before_the_setting.to_json())
         current = self.config.to_json()
         differ = sorted(k for k in current if k not in ("output_dir", "threads", "max_minutes", "render_cache")
@@ -294,20 +205,30 @@ class VLMRun:
             self.shard_index = index
         return self.shard, self.shard_images
 
-    def train_step(self) -> float:
+    @property
+    def seeing_only(self) -> bool:
+        """Still in the first ``tower_steps``, where only the tower learns to point."""
+        return self.step < self.config.tower_steps
+
+    def tower_loss(self, renders, images: np.ndarray, indices: np.ndarray):
+        """The seeing loss alone, from the image tokens only: the language model does not run."""
         import torch
 
+        from course_lib.vla.prompt import pixel_values_from_frames
+        from course_lib.vla.seeing import normalised_targets, seeing_loss
+
+        features = self.model.model.get_image_features(pixel_values=pixel_values_from_frames(self.processor, images))
+        tokens = torch.stack(list(features.pooler_output))
+        return seeing_loss(self.seeing_head, tokens, normalised_targets(renders, indices))
+
+    def answer_loss(self, renders, images: np.ndarray, indices: np.ndarray):
+        """Cross-entropy (+ the expected-bin term) on the answers, and the weighted seeing loss beside it."""
         from course_lib.vla.losses import expected_bin_l1
         from course_lib.vla.questions import position_tokenizer, scene_question_batch
         from course_lib.vla.seeing import image_tokens_of, normalised_targets, seeing_loss
-        from course_lib.vla.train import learning_rate, random_shift
+        from course_lib.vla.augment import random_shift
 
-        renders, images = self.current_shard()
-        self.model.train()
-        indices = self.rng.integers(0, len(renders), size=self.config.batch_size)
-        batch = scene_question_batch(self.processor, random_shift(images[indices], self.rng), renders, indices, self.rng)
-        for group in self.optimizer.param_groups:
-            group["lr"] = learning_rate(self.step, self.config)
+        batch = scene_question_batch(self.processor, random_shift(images, self.rng), renders, indices, self.rng)
         output = self.model(**batch)
         loss = output.loss + self.config.number_l1_weight * expected_bin_l1(
             output.logits, batch["labels"], position_tokenizer(len(self.processor.tokenizer)).token_range)
@@ -315,6 +236,20 @@ class VLMRun:
             tokens = image_tokens_of(output, len(indices))
             loss = loss + self.config.seeing_weight * seeing_loss(self.seeing_head, tokens,
                                                                   normalised_targets(renders, indices))
+        return loss
+
+    def train_step(self) -> float:
+        import torch
+
+        from course_lib.vla.train_config import learning_rate
+
+        renders, images = self.current_shard()
+        self.model.train()
+        indices = self.rng.integers(0, len(renders), size=self.config.batch_size)
+        for group in self.optimizer.param_groups:
+            group["lr"] = learning_rate(self.step, self.config)
+        loss_of = self.tower_loss if self.seeing_only else self.answer_loss
+        loss = loss_of(renders, images[indices], indices)
         if not torch.isfinite(loss):
             return loss.item()
         self.optimizer.zero_grad(set_to_none=True)
@@ -325,13 +260,22 @@ class VLMRun:
         self.step += 1
         return loss.detach().item()
 
+    def measure(self) -> dict:
+        """The vision report on the unseen scenes; while only the tower learns, just its pointer (no answers yet)."""
+        if self.seeing_only or self.step == self.config.tower_steps > 0:
+            from course_lib.vla.vision_report import seeing_report
+
+            images = model_images(self.processor, self.eval_renders.images)
+            return {"scenes": len(self.eval_renders),
+                    **seeing_report(self.model, self.processor, self.seeing_head, images, self.eval_renders)}
+        return vision_report(self.model, self.processor, self.eval_renders, seeing_head=self.seeing_head)
+
     def evaluate_and_save(self, loss: float) -> dict:
         import torch
 
-        report = {"step": self.step, "train_loss": loss,
-                  **vision_report(self.model, self.processor, self.eval_renders, seeing_head=self.seeing_head)}
+        report = {"step": self.step, "train_loss": loss, **self.measure()}
         self.history.append(report)
-        if report["where_mm_mean"] < self.best[0]:
+        if "where_mm_mean" in report and report["where_mm_mean"] < self.best[0]:
             self.best = (report["where_mm_mean"], self.step)
             save_vlm(self.config.output_dir / "best", self.model, self.processor, self.config, self.step)
         save_vlm(self.config.output_dir / "last", self.model, self.processor, self.config, self.step,
@@ -405,7 +349,7 @@ def train_vlm(config: VLMStageConfig, progress: bool = True) -> VLMStageResult:
         out_of_time = deadline is not None and time.perf_counter() > deadline
         if run.step % config.eval_every == 0 or run.step == config.steps or out_of_time:
             report = run.evaluate_and_save(loss)
-            bar.set_postfix(loss=f"{loss:.3f}", where_mm=f"{report['where_mm_mean']:.1f}",
+            bar.set_postfix(loss=f"{loss:.3f}", where_mm=f"{report.get('where_mm_mean', math.nan):.1f}",
                             seeing_mm=f"{report.get('seeing_mm_mean', math.nan):.1f}")
             log.info("step %d: %s", run.step, {k: v for k, v in report.items() if not k.endswith(("_colour", "_target"))})
         if out_of_time:
@@ -429,6 +373,7 @@ def _main(argv: list[str]) -> int:
     parser.add_argument("--render-cache", type=Path)
     positive = cli.at_least(1)
     for name, kind in (("steps", positive), ("batch-size", positive), ("lr", float), ("seeing-weight", float),
+                       ("tower-steps", cli.at_least(0)),
                        ("eval-every", positive),
                        ("eval-scenes", positive), ("scene-passes", positive), ("max-minutes", float),
                        ("seed", int), ("threads", positive)):
