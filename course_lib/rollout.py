@@ -13,10 +13,12 @@ whole batch in one call, which on a CPU costs little more than decoding for one 
 
 from __future__ import annotations
 
+import json
 from collections.abc import Iterator
 from contextlib import contextmanager
-from dataclasses import dataclass, replace
-from typing import TYPE_CHECKING, Protocol
+from dataclasses import asdict, dataclass, replace
+from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from tqdm.auto import tqdm
@@ -25,11 +27,9 @@ from course_lib.evaluate.failures import FirstClose, GroundTruth, classify_failu
 from course_lib.evaluate.stats import EvalResult, wilson_interval
 from course_lib.scenes import DEFAULT_START_SEED, Scene, seeded_scenes
 
-if TYPE_CHECKING:
-    from pathlib import Path
-
 __all__ = ["DEFAULT_IMAGE_SIZE", "DEFAULT_START_SEED", "BatchPolicy", "EpisodeOutcome", "LeRobotBatchPolicy", "Scene",
-           "episode_video", "render_settings", "run_episodes", "seeded_scenes", "stack_observations", "summarize"]
+           "episode_video", "render_settings", "run_episodes", "save_outcomes", "seeded_scenes", "stack_observations",
+           "summarize"]
 
 
 DEFAULT_IMAGE_SIZE = (96, 128)
@@ -200,6 +200,12 @@ def _torch_seeded(seed: int) -> Iterator[None]:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(seed)
         yield
+
+
+def save_outcomes(outcomes: list[EpisodeOutcome], path: Path) -> None:
+    """Every episode's outcome, scene included, as JSON: the record behind a published success rate."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps([asdict(outcome) for outcome in outcomes], indent=1, default=str))
 
 
 def summarize(outcomes: list[EpisodeOutcome], wall_s: float = 0.0) -> EvalResult:

@@ -15,7 +15,10 @@ The suites, each one question on scenes fixed by their seeds:
 - ``language``: the standard scenes, the instruction replaced by a paraphrase in turn (``--instructions
   FILE`` for your own; :mod:`~course_lib.evaluate.language`);
 - ``visual``: the standard scenes under one change of appearance each, in turn (:data:`VISUAL_VARIANTS`:
-  dimmer and brighter light, the camera moved or tilted, the cube repainted, a third cube on the table).
+  dimmer and brighter light, the camera moved or tilted, the cube repainted, a third cube on the table);
+- ``visual_far``: the same kinds of change about twice as far (:data:`VISUAL_FAR_VARIANTS`), beyond the
+  ranges a randomized recording covers by default (:class:`course_lib.sim.randomize.Randomization`): on
+  ``visual`` such a policy interpolates between looks it was trained on, on ``visual_far`` it extrapolates.
 
 The simulator accepts only positions a top-down grasp reaches (``course_lib.sim.scene.check_cube_xy``),
 so ``spatial`` cannot go beyond the sampled region yet; widening it is a change to that check.
@@ -102,7 +105,7 @@ def grounding_scenes(n: int, named: str) -> list[Scene]:
 
 # ----- the named suites -----
 
-SUITES: tuple[str, ...] = ("standard", "spatial", "grounding", "language", "visual")
+SUITES: tuple[str, ...] = ("standard", "spatial", "grounding", "language", "visual", "visual_far")
 EDGE_POSITIONS: tuple[tuple[float, float], ...] = (
     (0.095, 0.0), (0.225, 0.0), (0.195, -0.1125), (0.06, 0.2), (0.215, 0.07), (0.12, 0.12),
 )
@@ -120,6 +123,15 @@ VISUAL_VARIANTS: dict[str, dict] = {
 }
 """One change each; ``look`` holds the fields of :class:`course_lib.sim.look.Look`, ``extra_cube`` adds a cube."""
 
+VISUAL_FAR_VARIANTS: dict[str, dict] = {
+    "very_dim_light": {"look": {"light": 0.3}},
+    "very_bright_light": {"look": {"light": 2.5}},
+    "camera_moved_6cm": {"look": {"camera_shift": (0.0, 0.06, 0.0)}},
+    "camera_tilted_10deg": {"look": {"camera_pitch_deg": 10.0}},
+    "cube_very_dark": {"look": {"cube_shade": 0.35}},
+}
+"""The ``visual`` suite's changes of appearance about twice as far: outside the default randomization's ranges."""
+
 
 def suite_scenes(suite: str, n_episodes: int, start_seed: int = DEFAULT_START_SEED, cube_color: str = "red",
                  positions: list[tuple[float, float]] | None = None,
@@ -133,9 +145,10 @@ def suite_scenes(suite: str, n_episodes: int, start_seed: int = DEFAULT_START_SE
     if suite == "spatial":
         positions = positions or list(EDGE_POSITIONS)
         return [Scene(s.seed, cube_color, cube_xy=positions[i % len(positions)]) for i, s in enumerate(scenes)]
-    if suite == "visual":
-        variants = list(VISUAL_VARIANTS)
-        return [_visual_scene(s, variants[i % len(variants)]) for i, s in enumerate(scenes)]
+    if suite in ("visual", "visual_far"):
+        variants = VISUAL_VARIANTS if suite == "visual" else VISUAL_FAR_VARIANTS
+        names = list(variants)
+        return [_visual_scene(s, names[i % len(names)], variants) for i, s in enumerate(scenes)]
     if suite == "language":
         from course_lib.evaluate.language import paraphrases
 
@@ -156,11 +169,11 @@ def _check_suite_arguments(suite: str, positions, instructions) -> None:
         raise ValueError(f"instructions are for the language suite only, not {suite!r}: add --suite language")
 
 
-def _visual_scene(scene: Scene, variant: str) -> Scene:
+def _visual_scene(scene: Scene, variant: str, variants: dict[str, dict]) -> Scene:
     from course_lib.sim.look import Look
     from course_lib.sim.scene import default_cubes
 
-    change = VISUAL_VARIANTS[variant]
+    change = variants[variant]
     cubes = scene.cubes
     if "extra_cube" in change:
         cubes = (*(cubes or default_cubes(scene.cube_color, scene.seed)), change["extra_cube"])

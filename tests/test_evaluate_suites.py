@@ -35,7 +35,8 @@ def test_the_suites_lay_out_their_scenes():
     assert grounding[0].cube_color == "green" and grounding[1].cube_color != "green"
     spatial = suite_scenes("spatial", 3, positions=[(0.2, 0.05)])
     assert [s.cube_xy for s in spatial] == [(0.2, 0.05)] * 3
-    assert suite_scenes("standard", 2)[1].seed == 10_001 and SUITES == ("standard", "spatial", "grounding", "language", "visual")
+    assert suite_scenes("standard", 2)[1].seed == 10_001
+    assert SUITES == ("standard", "spatial", "grounding", "language", "visual", "visual_far")
     with pytest.raises(ValueError, match="valid suites: standard, spatial, grounding"):
         suite_scenes("hard", 2)
     with pytest.raises(ValueError, match="spatial suite only"):
@@ -55,7 +56,7 @@ def test_bad_position_files_are_one_line_errors_naming_the_line(tmp_path, capsys
     assert message in capsys.readouterr().err
 
 
-def test_unknown_suites_zero_episodes_and_a_missing_policy_are_refused(capsys):
+def test_unknown_suites_zero_episodes_a_missing_policy_and_stray_options_are_refused(capsys):
     with pytest.raises(SystemExit):
         evaluation.main(["--policy", "expert", "--suite", "hard"])
     assert "choose from 'standard', 'spatial', 'grounding', 'language', 'visual'" in capsys.readouterr().err
@@ -66,6 +67,8 @@ def test_unknown_suites_zero_episodes_and_a_missing_policy_are_refused(capsys):
     assert "name a checkpoint to evaluate, or a suite" in capsys.readouterr().err
     assert evaluation.main(["--policy", "expert", "--temporal-ensemble", "0.01"]) == 2
     assert "the expert policy has none: drop them" in capsys.readouterr().err
+    assert evaluation.main(["checkpoint", "--episodes-file", "episodes.json"]) == 2
+    assert "records the episodes of a suite run: add --suite standard" in capsys.readouterr().err
 
 
 def test_the_table_frame_figure_draws_the_region_the_simulator_accepts(tmp_path):

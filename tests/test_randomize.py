@@ -10,7 +10,7 @@ import pytest
 
 from course_lib.config import CourseConfig
 from course_lib.datasets import load_local_dataset
-from course_lib.evaluate.suites import VISUAL_VARIANTS
+from course_lib.evaluate.suites import VISUAL_FAR_VARIANTS, VISUAL_VARIANTS, suite_scenes
 from course_lib.record import (
     RANDOMIZATION_FILE,
     RecordConfig,
@@ -21,7 +21,7 @@ from course_lib.record import (
 )
 from course_lib.sim import SO100Sim
 from course_lib.sim.look import Look
-from course_lib.sim.randomize import BEYOND_DEFAULT_RANGES, Randomization, inside, look_for_episode
+from course_lib.sim.randomize import Randomization, draw_look, inside, look_for_episode
 from course_lib.sim.scene import MODEL_PATH
 from dataset_fixtures import make_synthetic_dataset
 
@@ -68,6 +68,12 @@ def test_the_same_seed_gives_the_same_look_and_every_range_varies_between_seeds(
 
 def test_no_randomization_and_off_both_give_the_recorded_look():
     assert look_for_episode(7, None) == look_for_episode(7, Randomization.off()) == Look()
+
+
+def test_a_fixed_range_draws_nothing_so_narrower_settings_keep_the_stream():
+    rng, untouched = np.random.default_rng(3), np.random.default_rng(3)
+    assert draw_look(rng, Randomization.off()) == Look()
+    assert rng.random() == untouched.random()  # the renders' later draws (arm pose, bin) stay where they were
 
 
 def test_the_ranges_read_back_from_json():
@@ -122,7 +128,10 @@ def test_the_visual_suite_is_interpolation_for_the_default_ranges_and_beyond_the
     appearance = {name: Look(**change["look"]) for name, change in VISUAL_VARIANTS.items() if "look" in change}
     assert set(VISUAL_VARIANTS) - set(appearance) == {"distractor"}  # a third cube: no range covers it
     assert all(inside(Randomization(), look) for look in appearance.values())
-    assert not any(inside(Randomization(), look) for look in BEYOND_DEFAULT_RANGES.values())
+    far = {name: Look(**change["look"]) for name, change in VISUAL_FAR_VARIANTS.items()}
+    assert not any(inside(Randomization(), look) for look in far.values())
+    far_scenes = suite_scenes("visual_far", 2 * len(far))  # the suite that measures extrapolation
+    assert [(scene.variant, scene.look) for scene in far_scenes] == 2 * list(far.items())
     narrow = Randomization(light=(0.8, 1.25), camera_shift_m=0.01, camera_tilt_deg=1.5, cube_shade=(0.85, 1.15))
     assert not any(inside(narrow, look) for look in appearance.values())  # the module docstring's narrow ranges
 

@@ -1,5 +1,7 @@
 """A change of look changes only the pixels, for one episode, and the visual suite names each change."""
 
+import json
+
 import numpy as np
 import pytest
 
@@ -43,10 +45,14 @@ def test_bad_looks_are_refused():
         SO100PickPlaceEnv().reset(seed=0, options={"look": {"light": 0.5}})
 
 
-def test_the_visual_suite_runs_each_change_in_turn_and_reports_each(capsys):
+def test_the_visual_suite_runs_each_change_in_turn_and_reports_each(capsys, tmp_path):
     scenes = suite_scenes("visual", len(VISUAL_VARIANTS))
     assert [scene.variant for scene in scenes] == list(VISUAL_VARIANTS)
     assert scenes[-1].cubes == ("red", "blue", "yellow") and scenes[0].look == Look(light=0.6)
-    assert evaluation.main(["--policy", "expert", "--suite", "visual", "--episodes", "2"]) == 0
+    episodes_file = tmp_path / "episodes.json"
+    assert evaluation.main(["--policy", "expert", "--suite", "visual", "--episodes", "2",
+                            "--episodes-file", str(episodes_file)]) == 0
     values = dict(line.split("=", 1) for line in capsys.readouterr().out.splitlines())
     assert values["variant_dim_light"] == "1/1" and values["variant_bright_light"] == "1/1"
+    episodes = json.loads(episodes_file.read_text())
+    assert [(e["scene"]["variant"], e["success"]) for e in episodes] == [("dim_light", True), ("bright_light", True)]

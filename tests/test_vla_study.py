@@ -29,6 +29,16 @@ def test_the_held_out_colour_is_never_a_pretraining_target_but_may_be_a_distract
     assert finetuning_config(course, 10).seed != finetuning_config(course, 25).seed
 
 
+def test_randomized_and_posed_sets_are_the_same_scenes_in_folders_of_their_own(course):
+    from course_lib.sim.randomize import Randomization
+
+    plain, posed = finetuning_config(course, 25), finetuning_config(course, 25, privileged_state=True)
+    randomized = pretraining_config(course, 8, randomize=Randomization())
+    assert posed.privileged_state and not plain.privileged_state and posed.seed == plain.seed
+    assert randomized.randomize == Randomization() and randomized.seed == pretraining_config(course, 8).seed
+    assert len({plain.root, posed.root, randomized.root, pretraining_config(course, 8).root}) == 4
+
+
 def test_every_regime_is_evaluated_on_the_same_held_out_seeds(course):
     table = conditions(course)
     demos = STUDY_SIZES["smoke"].demos[-1]

@@ -47,6 +47,15 @@ def test_a_seed_always_renders_the_same_scene_and_its_labels(scenes):
     assert not np.array_equal(scenes.images[0], scenes.images[1])
 
 
+def test_renders_draw_their_looks_from_the_recorders_randomizer_and_cache_by_every_setting(tmp_path):
+    from course_lib.sim.randomize import Randomization
+
+    wide = vla_renders.RenderSettings(looks=Randomization())
+    assert vla_renders.shard_path(tmp_path, 0, wide) != vla_renders.shard_path(tmp_path, 0, vla_renders.RenderSettings())
+    plain, varied = render_scenes(vla_renders.FRESH_SEED, 1), render_scenes(vla_renders.FRESH_SEED, 1, wide)
+    assert not np.array_equal(plain.images, varied.images)
+
+
 def test_every_scene_has_one_to_three_cubes_and_exact_labels(scenes):
     present = np.isfinite(scenes.cube_xy[..., 0])
     assert ((present.sum(axis=1) >= 1) & (present.sum(axis=1) <= 3)).all()

@@ -40,6 +40,8 @@ def _parser():
     parser.add_argument("--positions", type=Path, help="spatial suite: a file with one 'x y' (metres) per line")
     parser.add_argument("--instructions", type=Path, help="language suite: a file with one instruction per line")
     parser.add_argument("--episode-length", type=cli.at_least(1), default=300, help="control steps per episode")
+    parser.add_argument("--episodes-file", type=Path,
+                        help="with a suite: also write every episode's outcome (scene, success, failure) as JSON here")
     parser.add_argument("--base-dir", type=Path,
                         help="a LoRA run's base, where it is now (default: where the run recorded it)")
     return parser
@@ -53,6 +55,8 @@ def _main(argv: list[str]) -> int:
         torch.set_num_threads(args.threads)
     if args.suite or args.policy:
         return _run_suite(args)
+    if args.episodes_file is not None:
+        raise ValueError("--episodes-file records the episodes of a suite run: add --suite standard (or another suite)")
     if args.checkpoint is None:
         raise ValueError("name a checkpoint to evaluate, or a suite: --policy <checkpoint|expert|random> --suite "
                          f"<{'|'.join(SUITES)}>")
@@ -69,7 +73,7 @@ def _main(argv: list[str]) -> int:
 
 def _run_suite(args) -> int:
     """Roll the policy out on the suite with ``course_lib.rollout`` and print ``name=value`` lines."""
-    from course_lib.rollout import run_episodes, summarize
+    from course_lib.rollout import run_episodes, save_outcomes, summarize
 
     if args.checkpoint is not None and args.policy is not None:
         raise ValueError(f"name the policy once: either {args.checkpoint} or --policy {args.policy}, not both")
@@ -84,6 +88,8 @@ def _run_suite(args) -> int:
     outcomes = run_episodes(policy, scenes,
                             episode_length=args.episode_length, progress=False)
     result = summarize(outcomes, time.perf_counter() - start)
+    if args.episodes_file is not None:
+        save_outcomes(outcomes, args.episodes_file)
     failures = count_failures([outcome.failure_mode for outcome in outcomes])
     lines = {"policy": policy_name, "suite": args.suite or "standard", "episodes": len(outcomes),
              "successes": sum(result.successes), "wall_s": round(result.wall_s, 1), **successes_by_variant(outcomes),

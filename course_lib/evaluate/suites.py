@@ -11,10 +11,10 @@ from pathlib import Path
 
 import numpy as np
 
-from course_lib.scenes import EDGE_POSITIONS, SUITES, VISUAL_VARIANTS, read_positions, suite_scenes
+from course_lib.scenes import EDGE_POSITIONS, SUITES, VISUAL_FAR_VARIANTS, VISUAL_VARIANTS, read_positions, suite_scenes
 
-__all__ = ["EDGE_POSITIONS", "SUITES", "VISUAL_VARIANTS", "ExpertPolicy", "RandomPolicy", "read_positions",
-           "suite_policy", "suite_scenes"]
+__all__ = ["EDGE_POSITIONS", "SUITES", "VISUAL_FAR_VARIANTS", "VISUAL_VARIANTS", "ExpertPolicy", "RandomPolicy",
+           "read_positions", "suite_policy", "suite_scenes"]
 
 
 class ExpertPolicy:

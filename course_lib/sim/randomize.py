@@ -11,8 +11,8 @@ every layout and every expert motion exactly as in the plain recording: only the
 unreliable beyond them. :func:`inside` tells which looks lie within a randomization's ranges. The default
 ranges contain every appearance change of the ``visual`` evaluation suite (light ×0.6 and ×1.5, the camera
 moved 2 cm or tilted 3°, the cube repainted darker), with a margin, so on that suite a randomized policy
-*interpolates*; :data:`BEYOND_DEFAULT_RANGES` are the same kinds of change about twice as far, where it must
-*extrapolate*. The suite's third cube is not a change of appearance: no range here covers it. (A narrower
+*interpolates*; the ``visual_far`` suite (:data:`course_lib.scenes.VISUAL_FAR_VARIANTS`) makes the same kinds
+of change about twice as far, where it must *extrapolate*. The suite's third cube is not a change of appearance: no range here covers it. (A narrower
 randomization, e.g. ``Randomization(light=(0.8, 1.25), camera_shift_m=0.01, camera_tilt_deg=1.5,
 cube_shade=(0.85, 1.15))``, makes the visual suite itself extrapolation.)
 
@@ -111,17 +111,32 @@ def look_for_episode(seed: int, randomization: Randomization | None) -> Look:
     """
     if randomization is None:
         return Look()
-    r, rng = randomization, np.random.default_rng([seed, LOOK_STREAM])
+    return draw_look(np.random.default_rng([seed, LOOK_STREAM]), randomization)
 
-    def spread(half_width: float, size: int | None = None):
-        return rng.uniform(-half_width, half_width, size)
 
-    return Look(light=float(rng.uniform(*r.light)), light_azimuth_deg=float(spread(r.light_azimuth_deg)),
-                light_elevation_deg=float(spread(r.light_elevation_deg)),
-                camera_shift=tuple(spread(r.camera_shift_m, 3).tolist()),
-                camera_pitch_deg=float(spread(r.camera_tilt_deg)),
-                table_rgb_shift=tuple(spread(r.table_rgb, 3).tolist()),
-                bin_rgb_shift=tuple(spread(r.bin_rgb, 3).tolist()), cube_shade=float(rng.uniform(*r.cube_shade)))
+def draw_look(rng: np.random.Generator, randomization: Randomization) -> Look:
+    """One look within ``randomization``'s ranges, drawn from ``rng``.
+
+    The recorder draws from a stream of the episode's own (:func:`look_for_episode`); the VLM stage's renders
+    (:mod:`course_lib.vla.renders`) from their scene's stream. A range of zero width is a fixed value and
+    draws nothing, so narrower settings leave every later draw of the same stream as it was.
+    """
+    r = randomization
+
+    def between(low: float, high: float, size: int | None = None):
+        if low == high:
+            return low if size is None else np.full(size, low)
+        return rng.uniform(low, high, size)
+
+    camera_shift = between(-r.camera_shift_m, r.camera_shift_m, 3)
+    light = between(*r.light)
+    camera_pitch = between(-r.camera_tilt_deg, r.camera_tilt_deg)
+    return Look(light=float(light), camera_shift=tuple(camera_shift.tolist()), camera_pitch_deg=float(camera_pitch),
+                light_azimuth_deg=float(between(-r.light_azimuth_deg, r.light_azimuth_deg)),
+                light_elevation_deg=float(between(-r.light_elevation_deg, r.light_elevation_deg)),
+                table_rgb_shift=tuple(between(-r.table_rgb, r.table_rgb, 3).tolist()),
+                bin_rgb_shift=tuple(between(-r.bin_rgb, r.bin_rgb, 3).tolist()),
+                cube_shade=float(between(*r.cube_shade)))
 
 
 def inside(randomization: Randomization | None, look: Look, cube_color: str = "red") -> bool:
@@ -153,15 +168,3 @@ def cube_paint(cube_color: str) -> np.ndarray:
     check_color(cube_color)
     model = mujoco.MjModel.from_xml_path(str(MODEL_PATH))
     return model.mat_rgba[model.material(f"{cube_color}_cube").id, :3].astype(float)
-
-
-BEYOND_DEFAULT_RANGES: dict[str, Look] = {
-    "very_dim_light": Look(light=0.3),
-    "very_bright_light": Look(light=2.5),
-    "camera_moved_6cm": Look(camera_shift=(0.0, 0.06, 0.0)),
-    "camera_tilted_10deg": Look(camera_pitch_deg=10.0),
-    "cube_very_dark": Look(cube_shade=0.35),
-}
-"""The visual suite's kinds of change, each about twice as far as the default :class:`Randomization` reaches:
-where a randomized policy extrapolates. Evaluate them as scenes with ``dataclasses.replace(scene, look=look,
-variant=name)``."""

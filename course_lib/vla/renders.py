@@ -4,7 +4,8 @@ A real VLA starts from a vision-language model that saw millions of captioned we
 data; that is where it learnt to find a green cube. The course has no web, so the simulator plays it: every
 scene here is a fresh random layout -- one to three cubes of all five colours (green too: a VLM knows green
 although no robot demonstration picked it), the arm at a random pose with the jaws open or shut, now and then
-a cube already in the bin, and the light and front camera moved a little (the visual suite's changes). The
+a cube already in the bin, and the light and front camera moved a little, drawn by the recorder's own
+randomizer (:func:`course_lib.sim.randomize.draw_look`; :data:`VLM_STAGE_LOOKS` by default). The
 simulator knows every answer exactly, so the questions of :mod:`course_lib.vla.questions` cost nothing to
 label.
 
@@ -16,12 +17,14 @@ measuring come from ``FRESH_SEED`` on, a range no training shard uses.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import hashlib
+import json
+from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
-from course_lib.sim.look import Look
+from course_lib.sim.randomize import Randomization, draw_look
 from course_lib.sim.scene import CUBE_COLORS, HOME_POSE, SO100Sim
 from course_lib.sim.units import GRIPPER_INDEX
 
@@ -37,6 +40,11 @@ OPEN_GRIPPER = (20.0, 100.0)
 """Jaw openings (LeRobot 0-100) drawn for an open gripper; a shut one is drawn from ``SHUT_GRIPPER``: the gap
 between them keeps "is the gripper open?" unambiguous."""
 SHUT_GRIPPER = (0.0, 5.0)
+VLM_STAGE_LOOKS = Randomization(light=(0.6, 1.5), light_azimuth_deg=0.0, light_elevation_deg=0.0, camera_shift_m=0.02,
+                                camera_tilt_deg=3.0, table_rgb=0.0, bin_rgb=0.0, cube_shade=(1.0, 1.0))
+"""The looks the shipped VLM stage was rendered under: the visual suite's light (x0.6 .. x1.5) and camera changes
+(2 cm, 3 degrees) at the ends of the ranges. ``RenderSettings(looks=Randomization())`` renders the recorder's wider
+default ranges instead (light direction, table, bin and cube shade too)."""
 
 
 @dataclass(frozen=True)
@@ -51,12 +59,12 @@ class RenderSettings:
     """Share of scenes with one cube already lying in the bin."""
     home_pose_rate: float = 0.3
     """Share of scenes with the arm near its start pose, where every episode's first frames are."""
-    light: tuple[float, float] = (0.6, 1.5)
-    """Brightness factor range: the visual suite's dim (0.6) and bright (1.5) lights at the ends."""
-    camera_shift_m: float = 0.02
-    """The front camera moves up to this far along each axis (the visual suite moves it 2 cm)."""
-    camera_pitch_deg: float = 3.0
-    """And tilts up to this much (the visual suite tilts it 3 degrees)."""
+    looks: Randomization = VLM_STAGE_LOOKS
+    """How far the light, the front camera and the paint vary from scene to scene."""
+
+    def cache_key(self) -> str:
+        """A short fingerprint of every setting: shards rendered under other settings are never reused."""
+        return hashlib.sha256(json.dumps(asdict(self), sort_keys=True).encode()).hexdigest()[:10]
 
 
 @dataclass
@@ -81,12 +89,6 @@ class Renders:
     def on_table(self) -> np.ndarray:
         """(N, 5) bool: the cube is in the scene and not in the bin."""
         return np.isfinite(self.cube_xy[..., 0]) & ~self.in_bin
-
-
-def random_look(rng: np.random.Generator, settings: RenderSettings) -> Look:
-    shift = rng.uniform(-settings.camera_shift_m, settings.camera_shift_m, size=3)
-    return Look(light=float(rng.uniform(*settings.light)), camera_shift=tuple(shift.tolist()),
-                camera_pitch_deg=float(rng.uniform(-settings.camera_pitch_deg, settings.camera_pitch_deg)))
 
 
 def random_arm_pose(rng: np.random.Generator, ik, settings: RenderSettings) -> np.ndarray:
@@ -115,7 +117,7 @@ def render_scene(sim: SO100Sim, ik, seed: int, settings: RenderSettings) -> dict
     rng = np.random.default_rng([seed, 7])
     n_cubes = int(rng.integers(1, settings.max_cubes + 1))
     cubes = tuple(rng.choice(CUBE_COLORS, size=n_cubes, replace=False).tolist())
-    sim.reset(seed, cube_color=cubes[0], cubes=cubes, look=random_look(rng, settings))
+    sim.reset(seed, cube_color=cubes[0], cubes=cubes, look=draw_look(rng, settings.looks))
     in_bin = np.zeros(len(CUBE_COLORS), dtype=bool)
     if rng.random() < settings.in_bin_rate:
         binned = cubes[int(rng.integers(n_cubes))]
@@ -147,7 +149,7 @@ def render_scenes(first_seed: int, n: int, settings: RenderSettings = RenderSett
 
 
 def shard_path(cache_dir: Path, first_seed: int, settings: RenderSettings) -> Path:
-    return Path(cache_dir) / (f"renders-v{RENDER_VERSION}-{settings.height}x{settings.width}-c{settings.max_cubes}"
+    return Path(cache_dir) / (f"renders-v{RENDER_VERSION}-{settings.height}x{settings.width}-{settings.cache_key()}"
                               f"-{first_seed}-{SHARD_SIZE}.npz")
 
 

@@ -23,7 +23,7 @@ from course_lib import cli
 from course_lib.config import DATA_DIR, CourseConfig, load_config
 from course_lib.evaluate.failures import count_failures
 from course_lib.record import ensure_recorded
-from course_lib.rollout import EpisodeOutcome, run_episodes, summarize
+from course_lib.rollout import EpisodeOutcome, run_episodes, save_outcomes, summarize
 from course_lib.scenes import Scene, grounding_scenes, held_out_scenes, pretraining_scenes
 from course_lib.vla.base import BaseModelConfig
 from course_lib.vla.datasets import HELD_OUT_COLOR, PRETRAIN_COLORS, finetuning_config, pretraining_config
@@ -310,8 +310,7 @@ def evaluate_policy(policy, scenes: list[Scene], progress: bool = True, episodes
     start = time.perf_counter()
     outcomes = run_episodes(policy, scenes, progress=progress)
     if episodes_file is not None:
-        episodes_file.parent.mkdir(parents=True, exist_ok=True)
-        episodes_file.write_text(json.dumps([asdict(outcome) for outcome in outcomes], indent=1, default=str))
+        save_outcomes(outcomes, episodes_file)
     return outcome_summary(outcomes, time.perf_counter() - start)
 
 
