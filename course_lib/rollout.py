@@ -26,10 +26,11 @@ from tqdm.auto import tqdm
 from course_lib.evaluate.failures import FirstClose, GroundTruth, classify_failure, first_close, tilt
 from course_lib.evaluate.stats import EvalResult, wilson_interval
 from course_lib.scenes import DEFAULT_START_SEED, Scene, seeded_scenes
+from course_lib.sim.look import Look
 
 __all__ = ["DEFAULT_IMAGE_SIZE", "DEFAULT_START_SEED", "BatchPolicy", "EpisodeOutcome", "LeRobotBatchPolicy", "Scene",
-           "episode_video", "render_settings", "run_episodes", "save_outcomes", "seeded_scenes", "stack_observations",
-           "summarize"]
+           "episode_video", "load_outcomes", "render_settings", "run_episodes", "save_outcomes", "seeded_scenes",
+           "stack_observations", "summarize"]
 
 
 DEFAULT_IMAGE_SIZE = (96, 128)
@@ -206,6 +207,28 @@ def save_outcomes(outcomes: list[EpisodeOutcome], path: Path) -> None:
     """Every episode's outcome, scene included, as JSON: the record behind a published success rate."""
     path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps([asdict(outcome) for outcome in outcomes], indent=1, default=str))
+
+
+def load_outcomes(path: Path) -> list[EpisodeOutcome]:
+    """Read back what :func:`save_outcomes` wrote, as the outcomes it saved (a pairing test can use them again)."""
+    try:
+        records = json.loads(Path(path).read_text())
+    except (OSError, json.JSONDecodeError) as error:
+        raise ValueError(f"cannot read episode outcomes from {path} ({error}): write them with "
+                         "`python -m course_lib.evaluate ... --episodes-file FILE`") from error
+    return [_outcome_from_record(record) for record in records]
+
+
+def _outcome_from_record(record: dict) -> EpisodeOutcome:
+    def tuples(fields: dict) -> dict:  # JSON has lists where the dataclasses hold tuples
+        return {name: tuple(value) if isinstance(value, list) else value for name, value in fields.items()}
+
+    scene = tuples(record["scene"])
+    if scene["look"] is not None:
+        scene["look"] = Look(**tuples(scene["look"]))
+    first_close = record["first_close"]
+    return EpisodeOutcome(**{**record, "scene": Scene(**scene),
+                             "first_close": None if first_close is None else FirstClose(*first_close)})
 
 
 def summarize(outcomes: list[EpisodeOutcome], wall_s: float = 0.0) -> EvalResult:

@@ -11,8 +11,8 @@ from course_lib.config import CourseConfig
 from course_lib.vla.action_tokenizer import ActionTokenizer
 from course_lib.vla.datasets import HELD_OUT_COLOR, PRETRAIN_COLORS, finetuning_config, pretraining_config
 from course_lib.vla.plots import minmax_bins, plot_memory, plot_tokenization, round_trip_error
-from course_lib.vla.study import (SHIPPED_BASE, STUDY_SIZES, base_readme, conditions, grounding_scenes,
-                                  held_out_scenes, pretraining_scenes, results_table)
+from course_lib.vla.readmes import base_readme, results_table, vlm_readme
+from course_lib.vla.study import SHIPPED_BASE, STUDY_SIZES, conditions, grounding_scenes, held_out_scenes, pretraining_scenes
 
 
 @pytest.fixture
@@ -62,7 +62,7 @@ def test_results_table_and_readme_show_the_measured_numbers(course):
                             "wrong_cube": 1, "wall_s": 3.0}}
     table = results_table(results)
     assert "| lora_n25 | 7/10 | 40–89 % | 1 |" in table
-    readme = base_readme(course, results)
+    readme = base_readme(course, STUDY_SIZES[course.scale], results)
     assert table in readme and "python -m course_lib.vla.study --only record vlm pretrain" in readme
 
 
@@ -195,13 +195,11 @@ def test_an_evaluation_keeps_every_episode_it_summarises(tmp_path):
 
 
 def test_the_vlm_readme_tabulates_every_evaluation(course):
-    from course_lib.vla.study import vlm_readme
-
     history = [{"step": step, "where_mm_mean": mm, "where_mm_p90": 2 * mm, "colours_accuracy": 0.1, "average_answer_mm": 99.0,
                 "in_bin_accuracy": 0.9, "open_accuracy": 0.5,
                 "where_mm_by_colour": {c: mm for c in ("red", "blue", "green", "yellow", "purple")}}
                for step, mm in ((500, 117.6), (1000, 90.8))]
-    readme = vlm_readme(course, {"history": history, "best_step": 1000})
+    readme = vlm_readme(course, STUDY_SIZES[course.scale], {"history": history, "best_step": 1000})
     assert "| 500 | 118 | 235 | 118 | 10 % | 90 % | 50 % |" in readme and "step 1000 of" in readme
     assert "python -m course_lib.vla.study --ship-vlm" in readme and "scores 99 mm" in readme
 

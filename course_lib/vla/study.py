@@ -26,7 +26,8 @@ from course_lib.record import ensure_recorded
 from course_lib.rollout import EpisodeOutcome, run_episodes, save_outcomes, summarize
 from course_lib.scenes import Scene, grounding_scenes, held_out_scenes, pretraining_scenes
 from course_lib.vla.base import BaseModelConfig
-from course_lib.vla.datasets import HELD_OUT_COLOR, PRETRAIN_COLORS, finetuning_config, pretraining_config
+from course_lib.vla.datasets import finetuning_config, pretraining_config
+from course_lib.vla.readmes import base_readme, vlm_readme
 
 
 @dataclass(frozen=True)
@@ -157,7 +158,7 @@ def ship_base(course: CourseConfig) -> Path:
     vlm_progress = run_dir(course, "vlm") / "vlm_progress.json"
     if vlm_progress.is_file():
         shutil.copy(vlm_progress, SHIPPED_BASE / "vlm_progress.json")
-    (SHIPPED_BASE / "README.md").write_text(base_readme(course, results))
+    (SHIPPED_BASE / "README.md").write_text(base_readme(course, STUDY_SIZES[course.scale], results))
     return SHIPPED_BASE
 
 
@@ -179,73 +180,8 @@ def ship_vlm(course: CourseConfig) -> Path:
     shutil.rmtree(SHIPPED_VLM, ignore_errors=True)
     shutil.copytree(run / "best", SHIPPED_VLM)
     (SHIPPED_VLM / "vlm_progress.json").write_text(json.dumps(progress, indent=2))
-    (SHIPPED_VLM / "README.md").write_text(vlm_readme(course, progress))
+    (SHIPPED_VLM / "README.md").write_text(vlm_readme(course, STUDY_SIZES[course.scale], progress))
     return SHIPPED_VLM
-
-
-def vlm_readme(course: CourseConfig, progress: dict) -> str:
-    rows = [f"| {h['step']} | {h['where_mm_mean']:.0f} | {h['where_mm_p90']:.0f} | "
-            f"{h['where_mm_by_colour']['green']:.0f} | {100 * h['colours_accuracy']:.0f} % | "
-            f"{100 * h['in_bin_accuracy']:.0f} % | {100 * h['open_accuracy']:.0f} % |" for h in progress["history"]]
-    sizes = STUDY_SIZES[course.scale]
-    return f"""# The VLM stage of the course's VLA
-
-The vision-language model the course's VLA base starts from (`course_lib.vla.vlm`): the base's architecture
-({sizes.model.vision_tower} tower, {sizes.model.image_size}-pixel images), trained only on questions about random
-simulator renders (`course_lib.vla.renders`: one to three cubes of all five colours, the arm anywhere, light and
-front camera varied), never on an action. Kept here: the checkpoint with the lowest localisation error on 300
-scenes no training shard holds (step {progress['best_step']} of {sizes.vlm_steps}; `vlm_progress.json` has every
-evaluation). Rebuild it (a killed run resumes; seed {course.seed}):
-
-    COURSE_SCALE={course.scale} COURSE_SEED={course.seed} python -m course_lib.vla.study --only vlm
-    COURSE_SCALE={course.scale} python -m course_lib.vla.study --ship-vlm
-
-Measured on the unseen scenes at each evaluation (mean and 90th-percentile error of "where is the <colour> cube?",
-green alone, and the share of exactly right answers to the other questions). Always answering the average place
-scores {progress["history"][-1].get("average_answer_mm", float("nan")):.0f} mm: a model below that line is looking.
-
-| step | where, mean (mm) | where, p90 (mm) | green (mm) | which cubes | in the bin | gripper open |
-|---|---|---|---|---|---|---|
-{chr(10).join(rows)}
-"""
-
-
-def results_table(results: dict) -> str:
-    """The study's results as a Markdown table: successes, 95 % interval, wrong-cube picks."""
-    rows = [f"| {name} | {r['successes']}/{r['n']} | {100 * r['ci_low']:.0f}–{100 * r['ci_high']:.0f} % | "
-            f"{r['wrong_cube']} |" for name, r in results.items()] or ["| (not evaluated yet) | | | |"]
-    return "\n".join(["| condition | successes | 95 % interval | wrong cube |", "|---|---|---|---|", *rows])
-
-
-def base_readme(course: CourseConfig, results: dict) -> str:
-    sizes = STUDY_SIZES[course.scale]
-    model = sizes.model
-    return f"""# The course's pretrained VLA base
-
-A small vision-language-action model: a {model.vision_tower} vision tower ({model.image_size}-pixel images), a
-projector and a Llama-style language model, built from transformers' own classes
-(`FastVlmForConditionalGeneration` with a timm tower; `course_lib.vla.base`). Made in two stages, as real VLAs are:
-
-1. **VLM stage** (`course_lib.vla.vlm`, {sizes.vlm_steps} steps): questions about random simulator renders --
-   where is the <colour> cube, which cubes are on the table, where is the gripper, is it open, is the <colour>
-   cube in the bin -- on all five colours, with no action in sight.
-2. **Robot pretraining** (`course_lib.vla.train --regime pretrain --init-dir <vlm>`, {sizes.pretrain_steps} steps):
-   {sizes.pretrain_episodes} simulated expert demonstrations of every task except the held-out `{HELD_OUT_COLOR}`
-   cube ({", ".join(PRETRAIN_COLORS)}), each with one other cube on the table.
-
-Seed {course.seed}. Weights are safetensors; `action_tokenizer.json` / `state_tokenizer.json` hold the bin
-statistics; `vision.json` holds what the model sees on scenes no training shard holds.
-
-Rebuild it (a killed step resumes where it stopped; the run is seeded, but another machine or torch build may
-give slightly different weights):
-
-    COURSE_SCALE={course.scale} COURSE_SEED={course.seed} python -m course_lib.vla.study --only record vlm pretrain
-    COURSE_SCALE={course.scale} python -m course_lib.vla.study --ship
-
-Measured success over seeded episodes (`python -m course_lib.vla.study --only evaluate`, 95 % Wilson intervals):
-
-{results_table(results)}
-"""
 
 
 FINETUNE_REGIMES = ("lora", "oft", "full", "scratch")
