@@ -197,3 +197,12 @@ def test_the_course_keeps_its_randomized_dataset_beside_the_plain_one():
     assert plain.randomize is None and randomized.randomize == Randomization()
     assert randomized.root == plain.root.with_name(plain.root.name + "_randomized")
     assert randomized.num_episodes == plain.num_episodes == 200
+
+
+def test_the_preview_shows_each_scene_under_its_own_look():
+    from course_lib.sim.randomize import preview_looks
+
+    frames, captions = preview_looks([0, 1], size=(48, 64))
+    assert [frame.shape for frame in frames] == [(48, 64, 3)] * 2 and not np.array_equal(frames[0], frames[1])
+    light = look_for_episode(1, Randomization()).light
+    assert f"light x{light:.2f}" in captions[1]

@@ -31,7 +31,7 @@ import mujoco
 import numpy as np
 
 from course_lib.sim.look import MAX_LIGHT_ELEVATION_DEG, Look
-from course_lib.sim.scene import MODEL_PATH, check_color
+from course_lib.sim.scene import MODEL_PATH, SO100Sim, check_color
 
 LOOK_STREAM = 2
 """An episode's look comes from ``np.random.default_rng([scene_seed, LOOK_STREAM])``: a stream of its own,
@@ -137,6 +137,27 @@ def draw_look(rng: np.random.Generator, randomization: Randomization) -> Look:
                 table_rgb_shift=tuple(between(-r.table_rgb, r.table_rgb, 3).tolist()),
                 bin_rgb_shift=tuple(between(-r.bin_rgb, r.bin_rgb, 3).tolist()),
                 cube_shade=float(between(*r.cube_shade)))
+
+
+def preview_looks(seeds: list[int], randomization: Randomization | None = None, cube_color: str = "red",
+                  size: tuple[int, int] = (192, 256)) -> tuple[list[np.ndarray], list[str]]:
+    """The front camera's view of each scene seed under the look a randomized recording gives it, with captions.
+
+    What a learner should look at before recording: if the policy's camera could never see the cube under some
+    of these looks, the ranges are too wide; if they all look alike, too narrow.
+    """
+    randomization = randomization or Randomization()
+    sim, frames, captions = SO100Sim(), [], []
+    try:
+        for seed in seeds:
+            look = look_for_episode(seed, randomization)
+            sim.reset(seed, cube_color=cube_color, look=look)
+            frames.append(sim.render("front", *size))
+            captions.append(f"scene {seed}: light x{look.light:.2f}, camera moved "
+                            f"{100 * max(map(abs, look.camera_shift)):.1f} cm, tilted {look.camera_pitch_deg:+.1f} deg")
+    finally:
+        sim.close()
+    return frames, captions
 
 
 def inside(randomization: Randomization | None, look: Look, cube_color: str = "red") -> bool:
