@@ -7,6 +7,7 @@ needs to import (about 9 on a 2-core machine). No test asserts a duration.
 
 from __future__ import annotations
 
+import signal
 import tempfile
 import time
 from collections.abc import Iterator
@@ -60,6 +61,17 @@ def test_the_default_socket_folder_is_private_and_goes_with_the_server(tmp_path)
     with start_server_process("dummy", socket_path=socket_path, log_dir=tmp_path) as server:
         assert server.health()["status"] == "ok"
     assert not socket_path.parent.exists()
+
+
+def test_a_server_started_from_a_background_job_still_stops_cleanly_on_ctrl_c(socket_path, tmp_path):
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)  # what `make test &` in a script hands its children
+    try:
+        server = start_server_process("dummy", socket_path=socket_path, log_dir=tmp_path)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    with server:
+        assert server.health()["status"] == "ok"
+    assert server.process.returncode == 0 and not socket_path.exists()  # it heard the Ctrl-C, was not killed
 
 
 def test_a_missing_policy_path_is_named_before_any_process_starts(socket_path, tmp_path):

@@ -292,7 +292,10 @@ def serve_until_interrupted(policy: ChunkPolicy, args: argparse.Namespace, note:
     """Serve ``policy`` as ``args`` (:func:`build_parser`'s) say until Ctrl-C or SIGTERM; ``note`` joins the banner."""
     server_class = _server_class(args.transport)
     with server_class(policy, socket_path=args.socket, tcp=args.tcp, token=args.token) as server:
-        previous = signal.signal(signal.SIGTERM, _interrupt)  # kill, systemd, docker stop: clean up as for Ctrl-C
+        # Ctrl-C, and kill/systemd/docker stop, both end in the same clean-up. Installed here, not assumed: a
+        # process started in the background of a script (``cmd &``) inherits SIGINT *ignored*, and Python keeps it
+        # ignored, so ServerProcess.stop()'s Ctrl-C would go unheard and the server be killed, its socket left behind.
+        previous = {number: signal.signal(number, _interrupt) for number in (signal.SIGINT, signal.SIGTERM)}
         try:
             print(f"serving the {server.policy_name} policy (chunks of {policy.chunk_size} actions){note} on "
                   f"{server.where}", flush=True)
@@ -300,7 +303,8 @@ def serve_until_interrupted(policy: ChunkPolicy, args: argparse.Namespace, note:
         except KeyboardInterrupt:
             pass
         finally:
-            signal.signal(signal.SIGTERM, previous)
+            for number, handler in previous.items():
+                signal.signal(number, handler)
     return 0
 
 
