@@ -163,6 +163,28 @@ def test_each_connect_draws_new_scenes_unless_seeded(tmp_path, caplog):
     np.testing.assert_array_equal(first_cube(7), first_cube(7))
 
 
+def test_randomized_looks_change_the_pixels_of_the_same_scene_not_its_layout(tmp_path):
+    from course_lib.sim import SO100Sim
+    from course_lib.sim.randomize import Randomization, look_for_episode
+
+    def first_scene(randomize_looks):
+        robot = SO100SimRobot(SO100SimRobotConfig(seed=7, randomize_looks=randomize_looks, calibration_dir=tmp_path))
+        robot.connect()
+        observation = robot.get_observation()
+        cube = robot.sim.cube_pose("red")
+        robot.disconnect()
+        return observation["front"], cube
+
+    plain_frame, plain_cube = first_scene(False)
+    randomized_frame, randomized_cube = first_scene(True)
+    np.testing.assert_array_equal(plain_cube, randomized_cube)
+    assert not np.array_equal(plain_frame, randomized_frame)
+    sim = SO100Sim()  # the recorder's look for scene seed 7, so both recorders agree
+    sim.reset(7, cube_color="red", look=look_for_episode(7, Randomization()))
+    np.testing.assert_array_equal(randomized_frame, sim.render("front", *randomized_frame.shape[:2]))
+    sim.close()
+
+
 def test_out_of_range_action_is_clipped_and_counted(robot):
     action = {name: value for name, value in robot.get_observation().items() if name.endswith(".pos")}
     action["elbow_flex.pos"] = 1000.0

@@ -34,6 +34,7 @@ from lerobot.robots.utils import ensure_safe_goal_position
 from lerobot.utils.errors import DeviceAlreadyConnectedError, DeviceNotConnectedError
 
 from course_lib.sim import CAMERAS, SO100Sim
+from course_lib.sim.randomize import Randomization, look_for_episode
 from course_lib.sim.scene import check_color, check_cubes
 from course_lib.sim.units import FEATURE_NAMES, clip_to_limits
 
@@ -119,6 +120,10 @@ class SO100SimRobotConfig(RobotConfig):
     """Scene ``k`` of a session is randomised with ``seed + k``. ``None`` draws a fresh seed at every
     connect (and logs it), so a resumed recording gets new scenes instead of repeating the first ones;
     pass the logged ``--robot.seed`` to replay a session exactly."""
+    randomize_looks: bool = False
+    """Domain randomization (``course_lib.sim.randomize``): every scene under its own light, camera pose and
+    paint, drawn from ``Randomization()``'s default ranges by the scene's seed, as the course's recorder does
+    with ``RecordConfig.randomize``. Off: every scene looks as the model file paints it."""
     session: str = "so100_sim"
     """Name under which in-process teleoperators find this arm's simulation."""
     fps: int = DEFAULT_FPS
@@ -152,10 +157,14 @@ class SimSession:
     """The wall clock robot and leaders share (``lerobot-record``'s own); tests substitute a fake one."""
     cubes: tuple[str, ...] | None = None
     """The colours on the table; ``None``: ``default_cubes(cube_color, seed)`` of each scene."""
+    randomization: Randomization | None = None
+    """How far each scene's look may vary; ``None``: never."""
 
     def new_scene(self) -> None:
         """Lay out a fresh, randomised scene: what a person does between two real recordings."""
-        self.sim.reset(seed=self.seed + self.scenes, cube_color=self.cube_color, cubes=self.cubes)
+        seed = self.seed + self.scenes
+        look = None if self.randomization is None else look_for_episode(seed, self.randomization)
+        self.sim.reset(seed=seed, cube_color=self.cube_color, cubes=self.cubes, look=look)
         self.scenes += 1
 
 
@@ -216,7 +225,8 @@ class SO100SimRobot(Robot):
     def connect(self, calibrate: bool = True) -> None:
         if self.is_connected:
             raise DeviceAlreadyConnectedError(f"{self} is already connected")
-        self.session = SimSession(SO100Sim(), self.config.cube_color, self._scene_seed(), cubes=self.config.cubes)
+        self.session = SimSession(SO100Sim(), self.config.cube_color, self._scene_seed(), cubes=self.config.cubes,
+                                  randomization=Randomization() if self.config.randomize_looks else None)
         self.session.new_scene()
         self._last_send, self._owed_s = None, 0.0
         for camera in self.cameras.values():
