@@ -153,7 +153,7 @@ def preview_looks(seeds: list[int], randomization: Randomization | None = None, 
             look = look_for_episode(seed, randomization)
             sim.reset(seed, cube_color=cube_color, look=look)
             frames.append(sim.render("front", *size))
-            captions.append(f"scene {seed}: light x{look.light:.2f}, camera moved "
+            captions.append(f"scene {seed}: light x{look.light:.2f}\ncamera moved "
                             f"{100 * max(map(abs, look.camera_shift)):.1f} cm, tilted {look.camera_pitch_deg:+.1f} deg")
     finally:
         sim.close()
