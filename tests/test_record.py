@@ -271,9 +271,9 @@ def test_without_distractors_the_scenes_are_drawn_as_before(tmp_path, monkeypatc
     from course_lib.sim.look import Look
 
     record_demonstrations(small_config(tmp_path / "d", num_episodes=1, cameras=()), progress=False)
-    # Only the recorder names a look (SO100Sim's constructor and the robot's own reset do not): the
-    # default table, as the scene file looks, as in every dataset recorded before.
-    recorder_resets = [call for call in resets if "look" in call]
+    # Only the recorder gives a look (SO100Sim's constructor gives none, the robot's own reset None unless it
+    # randomizes): the default table, as the scene file looks, as in every dataset recorded before.
+    recorder_resets = [call for call in resets if call.get("look") is not None]
     assert len(recorder_resets) == 1 and set(recorder_resets[0]) == {"seed", "cube_color", "cubes", "look"}
     assert recorder_resets[0]["cubes"] is None and recorder_resets[0]["look"] == Look()
 
