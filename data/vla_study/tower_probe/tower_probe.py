@@ -3,7 +3,7 @@
 A spatial-softmax readout (course_lib.vla.seeing.SeeingHead, one-hot cell index appended so it knows each cell)
 is trained on frozen features of 3000 random renders and measured on 300 fresh ones, and on 300 fresh ones with
 the arm near home (every episode's first frame). Towers: the camera ACT's ResNet-18 (trained on 200 red-cube
-demonstrations), the shipped VLM stage's tower (data/vla_vlm), and a random-weight ACT ResNet-18 as the floor.
+demonstrations) and the shipped VLM stage's tower (data/vla_vlm); the floor is always answering the average place.
 usage: tower_probe.py <act run dir> [<randomized act run dir>]
 """
 import json
@@ -31,13 +31,9 @@ home = render_scenes(FRESH_SEED + 500_000, N_TEST, replace(settings, home_pose_r
 print(f"rendered in {time.time() - t0:.0f} s", flush=True)
 
 
-def act_tokens(checkpoint, images, random_weights=False):
+def act_tokens(checkpoint, images):
     policy = LeRobotBatchPolicy(checkpoint)
     backbone = policy.policy.model.backbone
-    if random_weights:
-        for module in backbone.modules():
-            if hasattr(module, "reset_parameters"):
-                module.reset_parameters()
     out = []
     with torch.inference_mode():
         for start in range(0, len(images), 200):
@@ -120,9 +116,6 @@ def average_place_row():
 
 rows = [average_place_row()]
 runs = sys.argv[1:]
-if runs:
-    checkpoint = Path(runs[0]) / "checkpoints" / "best" / "pretrained_model"
-    rows.append(probe("act_resnet18_random_weights", lambda im: act_tokens(checkpoint, im, random_weights=True)))
 for run in runs:
     ckpt = Path(run) / "checkpoints" / "best" / "pretrained_model"
     rows.append(probe(f"act_resnet18_{Path(run).name}", lambda im, c=ckpt: act_tokens(c, im)))
