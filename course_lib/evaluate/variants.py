@@ -11,7 +11,8 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from course_lib.evaluate.stats import EvalResult, wilson_interval
+from course_lib.evaluate.stats import EvalResult
+from course_lib.rollout import summarize
 
 ALL_SCENES = "all"
 """The row of a table (and the group of a chart) that counts every scene of the suite together."""
@@ -23,14 +24,7 @@ def by_variant(outcomes: Sequence) -> dict[str, EvalResult]:
     for outcome in outcomes:
         groups.setdefault(outcome.scene.variant or "unchanged", []).append(outcome)
     groups[ALL_SCENES] = list(outcomes)
-    return {name: _result(group) for name, group in groups.items()}
-
-
-def _result(outcomes: list) -> EvalResult:
-    successes = [bool(outcome.success) for outcome in outcomes]
-    return EvalResult(successes=successes, seeds=[outcome.scene.seed for outcome in outcomes],
-                      success_rate=sum(successes) / len(successes),
-                      interval=wilson_interval(sum(successes), len(successes)), wall_s=0.0)
+    return {name: summarize(group) for name, group in groups.items()}
 
 
 def variant_table(runs: dict[str, Sequence]) -> list[dict[str, str]]:
