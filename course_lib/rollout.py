@@ -1,11 +1,14 @@
 """Roll any policy out in the simulator on named, seeded scenes — many episodes side by side.
 
-``course_lib.evaluate`` drives LeRobot's own ``eval_policy``, which takes LeRobot policies only. The
-VLAs of notebook 04b are transformers models, and comparing them with ACT is only fair on the *same*
-scenes. So this module defines one small interface every policy is wrapped in (:class:`BatchPolicy`)
-and one loop that runs it on a list of :class:`~course_lib.scenes.Scene` s (defined in
-:mod:`course_lib.scenes`, re-exported here); ``SO100PickPlaceEnv.reset(seed=…)`` lays out the same scene
-as ``lerobot-eval`` does for that seed, so the numbers agree with ``course_lib.evaluate``'s.
+This is the course's one rollout engine: every success rate it reports (``course_lib.evaluate``, the
+suites, the VLA studies) is counted here. LeRobot's own ``eval_policy`` (``lerobot-eval``) takes LeRobot
+policies only; the VLAs of notebook 04b are transformers models, and comparing them with ACT is only fair
+on the *same* scenes. So this module defines one small interface every policy is wrapped in
+(:class:`BatchPolicy`) and one loop that runs it on a list of :class:`~course_lib.scenes.Scene` s (defined
+in :mod:`course_lib.scenes`, re-exported here). ``SO100PickPlaceEnv.reset(seed=…)`` lays out the same scene
+as ``lerobot-eval`` does for that seed, and a LeRobot checkpoint sends the arm ``eval_policy``'s actions bit
+for bit (``tests/test_evaluate.py`` runs both engines and compares), so the numbers agree with
+``lerobot-eval``'s.
 
 Episodes run in lock-step batches (``n_envs`` at a time): a VLA decodes its action tokens for the
 whole batch in one call, which on a CPU costs little more than decoding for one episode.
@@ -33,6 +36,7 @@ __all__ = ["DEFAULT_IMAGE_SIZE", "DEFAULT_START_SEED", "BatchPolicy", "EpisodeOu
            "stack_observations", "summarize"]
 
 
+PRIVILEGED_KEY = "observation.environment_state"  # lerobot.utils.constants.OBS_ENV_STATE, without importing LeRobot
 DEFAULT_IMAGE_SIZE = (96, 128)
 """Height and width of the camera frames of the course's datasets at the smoke and workshop scales."""
 
@@ -46,7 +50,8 @@ class BatchPolicy(Protocol):
     def act(self, observations: dict[str, np.ndarray], tasks: list[str], active: np.ndarray) -> np.ndarray:
         """``observations``: ``{"front": (B, H, W, 3) uint8, "state": (B, 6) float32}`` → ``(B, 6)`` actions.
 
-        One image per camera the policy names in an optional ``cameras`` attribute (default: ``front``).
+        One image per camera the policy names in an optional ``cameras`` attribute (default: ``front``);
+        with a true ``privileged_state`` attribute, also ``"environment_state"``: the task cube's pose (B, 7).
         ``active`` marks the episodes still running; a policy may skip work for the others (their
         actions are ignored).
         """
@@ -82,14 +87,15 @@ def render_settings(policy, image_size: tuple[int, int] | None = None) -> tuple[
 
 
 class _Envs:
-    """``n`` simulated envs rendering what the policy was trained on."""
+    """``n`` simulated envs rendering what ``policy`` was trained on (and the cube's pose, if it reads it)."""
 
-    def __init__(self, n: int, image_size: tuple[int, int], cameras: tuple[str, ...], episode_length: int):
+    def __init__(self, n: int, policy, image_size: tuple[int, int] | None, episode_length: int):
         from course_lib.sim import SO100PickPlaceEnv
 
-        self.cameras = cameras
-        self.envs = [SO100PickPlaceEnv(cameras=cameras, image_size=image_size, episode_length=episode_length)
-                     for _ in range(n)]
+        size, self.cameras = render_settings(policy, image_size)
+        privileged = getattr(policy, "privileged_state", False)
+        self.envs = [SO100PickPlaceEnv(cameras=self.cameras, image_size=size, episode_length=episode_length,
+                                       privileged_state=privileged) for _ in range(n)]
 
     def reset(self, scenes: list[Scene]) -> list[dict]:
         observations = []
@@ -106,9 +112,13 @@ class _Envs:
 
 
 def stack_observations(observations: list[dict], cameras: tuple[str, ...]) -> dict[str, np.ndarray]:
-    """Env observations as one batch for a policy: ``{camera: (B, H, W, 3) uint8, ..., "state": (B, 6) float32}``."""
-    images = {camera: np.stack([o["pixels"][camera] for o in observations]) for camera in cameras}
-    return {**images, "state": np.stack([o["agent_pos"] for o in observations]).astype(np.float32)}
+    """Env observations as one batch for a policy: ``{camera: (B, H, W, 3) uint8, ..., "state": (B, 6) float32}``,
+    and ``"environment_state"`` (B, 7) when the envs give the cube's pose (a privileged policy)."""
+    batch = {camera: np.stack([o["pixels"][camera] for o in observations]) for camera in cameras}
+    batch["state"] = np.stack([o["agent_pos"] for o in observations]).astype(np.float32)
+    if "environment_state" in observations[0]:
+        batch["environment_state"] = np.stack([o["environment_state"] for o in observations]).astype(np.float32)
+    return batch
 
 
 def _check_actions(actions: np.ndarray, n: int) -> np.ndarray:
@@ -173,7 +183,7 @@ def run_episodes(policy: BatchPolicy, scenes: list[Scene], image_size: tuple[int
     """
     if not scenes:
         raise ValueError("no scenes to run: pass at least one Scene (see seeded_scenes)")
-    envs = _Envs(min(n_envs, len(scenes)), *render_settings(policy, image_size), episode_length)
+    envs = _Envs(min(n_envs, len(scenes)), policy, image_size, episode_length)
     outcomes: list[EpisodeOutcome] = []
     try:
         with tqdm(total=len(scenes), desc="episodes", unit="episode", disable=not progress) as bar:
@@ -249,6 +259,8 @@ class LeRobotBatchPolicy:
         self.policy, self.preprocessor, self.postprocessor = load_policy(checkpoint, device, n_action_steps,
                                                                          temporal_ensemble, base_dir)
         self.image_keys = [k for k in self.policy.config.input_features if k.startswith("observation.images.")]
+        self.privileged_state = PRIVILEGED_KEY in self.policy.config.input_features
+        """The policy reads the true cube pose (``observation.environment_state``), so the envs must give it."""
         self.cameras = tuple(key.removeprefix("observation.images.") for key in self.image_keys) or ("front",)
         shapes = [self.policy.config.input_features[key].shape for key in self.image_keys]
         self.render_size = tuple(shapes[0][1:]) if shapes else DEFAULT_IMAGE_SIZE
@@ -264,6 +276,8 @@ class LeRobotBatchPolicy:
             # Contiguous, as LeRobot's preprocess_observation makes it: a strided image takes another convolution
             # path, and the actions then differ from lerobot-eval's in the last bit (tests/test_evaluate.py).
             batch[key] = torch.from_numpy(observations[camera]).permute(0, 3, 1, 2).contiguous().float() / 255.0
+        if self.privileged_state:
+            batch[PRIVILEGED_KEY] = torch.from_numpy(observations["environment_state"])
         return self.preprocessor(batch)
 
     def act(self, observations: dict[str, np.ndarray], tasks: list[str], active: np.ndarray) -> np.ndarray:
@@ -287,7 +301,7 @@ def episode_video(policy: BatchPolicy, scene: Scene, image_size: tuple[int, int]
 
     The policy sees ``image_size`` frames, as in training; the video is rendered larger for people.
     """
-    envs = _Envs(1, *render_settings(policy, image_size), episode_length)
+    envs = _Envs(1, policy, image_size, episode_length)
     env = envs.envs[0]
     try:
         observation = envs.reset([scene])[0]

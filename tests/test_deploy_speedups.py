@@ -17,7 +17,7 @@ import torch
 from course_lib.bench import deploy as deploy_bench
 from course_lib.bench.deploy import tiny_act_checkpoint
 from course_lib.deploy.client import PolicyClient
-from course_lib.deploy.policies import VLAChunkPolicy
+from course_lib.deploy.policies import load_chunk_policy
 from course_lib.deploy.server import PolicyServer
 from course_lib.deploy.speedups import (
     INSTRUCTION, INT8_TOLERANCE, PreallocatedInputs, act_chunk_function, act_cuda_graph_timing, allocated_inputs,
@@ -98,7 +98,7 @@ def test_the_benchmark_prints_every_speedup(act_checkpoint, lora_vla, capsys):
 
 
 def test_the_course_vla_is_served_chunk_by_chunk(lora_vla):
-    policy = VLAChunkPolicy(lora_vla)
+    policy = load_chunk_policy("vla", lora_vla)  # a LoRA run, served as LeRobot's course_vla policy
     observation = observations(1)[0]  # a 96x128 frame: the VLA resizes it to its own size
     with tempfile.TemporaryDirectory(prefix="deploy-vla-") as folder:
         socket_path = Path(folder) / "policy.sock"

@@ -1,5 +1,6 @@
 """Success-rate arithmetic and one end-to-end simulated episode of a tiny checkpoint."""
 
+import mediapy
 import numpy as np
 import pytest
 from dataset_fixtures import make_synthetic_dataset
@@ -7,7 +8,6 @@ from dataset_fixtures import make_synthetic_dataset
 from course_lib import evaluate as evaluation
 from course_lib import train as training
 from course_lib.evaluate import EvalResult, episode_frames, evaluate, load_policy, plot_success_rates, wilson_interval
-from course_lib.sim.env import SO100PickPlaceEnv
 
 
 @pytest.mark.parametrize(
@@ -26,18 +26,6 @@ def test_wilson_interval_rejects_impossible_counts():
         wilson_interval(11, 10)
 
 
-def film_with_reset_counts(monkeypatch) -> None:
-    """Every rendered frame of the sim env holds the number of resets so far (1 = the first episode)."""
-    real_reset = SO100PickPlaceEnv.reset
-
-    def counting_reset(self, **kwargs):
-        self.resets_so_far = getattr(self, "resets_so_far", 0) + 1
-        return real_reset(self, **kwargs)
-
-    monkeypatch.setattr(SO100PickPlaceEnv, "reset", counting_reset)
-    monkeypatch.setattr(SO100PickPlaceEnv, "render", lambda self: np.full((96, 128, 3), self.resets_so_far, np.uint8))
-
-
 def train_tiny(tmp_path, policy: str):
     """A two-step smoke-scale run of ``policy`` on a small synthetic dataset; returns its run folder."""
     root = make_synthetic_dataset(tmp_path / "dataset", episodes_per_task=2, n_frames=32)
@@ -47,15 +35,15 @@ def train_tiny(tmp_path, policy: str):
     return tmp_path / "run"
 
 
-def test_a_tiny_checkpoint_runs_in_the_simulator(tmp_path, monkeypatch):
+def test_a_tiny_checkpoint_runs_in_the_simulator(tmp_path):
     train_tiny(tmp_path, "act")
-    result = evaluate(tmp_path / "run", n_episodes=1, episode_length=5)
+    result = evaluate(tmp_path / "run", n_episodes=1, episode_length=5, n_videos=1, videos_dir=tmp_path / "videos")
     assert len(result.successes) == 1 and result.seeds == [10_000]
     assert result.interval == wilson_interval(sum(result.successes), 1)
-    film_with_reset_counts(monkeypatch)
+    assert result.video_paths == [str(tmp_path / "videos" / "eval_episode_0.mp4")]
+    assert mediapy.read_video(result.video_paths[0]).shape[0] == 6  # the reset scene and one frame per step
     frames, _ = episode_frames(tmp_path / "run", episode_length=3)
-    assert frames.shape == (4, 96, 128, 3)  # the reset scene and one frame per step
-    assert (frames == 1).all(), "the video must end on the episode's last step, not on the auto-reset scene"
+    assert frames.shape == (4, 240, 320, 3)  # filmed larger than the policy's 96 x 128 camera
     policy, _, _ = load_policy(tmp_path / "run", n_action_steps=1)
     assert policy.config.n_action_steps == 1
     with pytest.raises(ValueError, match="between 1 and the predicted chunk's 10 steps"):
@@ -97,6 +85,8 @@ def test_impossible_counts_are_refused_before_the_model_loads(tmp_path, capsys):
         evaluate(missing, n_episodes=0)  # not FileNotFoundError: nothing was loaded yet
     with pytest.raises(ValueError, match="0 or more"):
         evaluate(missing, n_episodes=3, n_videos=-1)
+    with pytest.raises(ValueError, match="pass videos_dir"):
+        evaluate(missing, n_episodes=3, n_videos=1)
     with pytest.raises(SystemExit) as exit_:
         evaluation.main([str(missing), "--episodes", "-5"])
     assert exit_.value.code == 2 and "--episodes: must be at least 1, got -5" in capsys.readouterr().err
@@ -127,29 +117,50 @@ def test_a_tiny_diffusion_checkpoint_is_evaluated_like_act(tmp_path, capsys):
     assert lines[-3].startswith("success_rate=") and lines[-1].startswith("ci_high=")
 
 
-def test_lerobots_eval_loop_and_the_course_rollout_take_the_same_actions(tmp_path):
-    """Two engines roll LeRobot policies out: LeRobot's own (``evaluate``) and the course's (``rollout``).
+def lerobot_env_for(policy, episode_length: int):
+    """LeRobot's own vector env for ``policy``: its cameras at their size, as ``lerobot-eval --env.type=so100_sim``."""
+    from lerobot.envs import make_env
+    from lerobot.utils.constants import OBS_ENV_STATE, OBS_IMAGES
 
-    On the same checkpoint and seed they must send the arm the very same actions, bit for bit, or the
-    suites' numbers and ``lerobot-eval``'s would drift apart without anyone noticing.
+    from course_lib.envs import SO100SimEnvConfig
+
+    shapes = {name.removeprefix(f"{OBS_IMAGES}."): feature.shape
+              for name, feature in policy.config.input_features.items() if name.startswith(OBS_IMAGES)}
+    _, height, width = next(iter(shapes.values()))
+    config = SO100SimEnvConfig(cameras=tuple(shapes), observation_height=height, observation_width=width,
+                               episode_length=episode_length,
+                               privileged_state=OBS_ENV_STATE in policy.config.input_features)
+    envs = make_env(config, n_envs=1)
+    return config, envs, next(iter(next(iter(envs.values())).values()))
+
+
+def test_lerobots_eval_loop_and_the_course_rollout_take_the_same_actions(tmp_path):
+    """The course counts every episode with its own engine (``course_lib.rollout``); LeRobot has another
+    (``eval_policy``, behind ``lerobot-eval``). This test is the only place the course still runs LeRobot's.
+
+    On the same checkpoint and seeds they must send the arm the very same actions, bit for bit, and count
+    the same successes, or the course's numbers and ``lerobot-eval``'s would drift apart unnoticed.
     """
+    import contextlib
+    import io
+
     import torch
     from lerobot.envs import close_envs, make_env_pre_post_processors
+    from lerobot.scripts.lerobot_eval import eval_policy
     from lerobot.scripts.lerobot_eval import rollout as lerobot_rollout
 
-    from course_lib.evaluate.success_rate import _vector_env, env_config_for, per_step_bars_hidden
     from course_lib.rollout import LeRobotBatchPolicy, run_episodes
     from course_lib.scenes import seeded_scenes
 
     run = train_tiny(tmp_path, "act")
     policy, preprocessor, postprocessor = load_policy(run)
-    env_config = env_config_for(policy, episode_length=8)
-    env_preprocessor, env_postprocessor = make_env_pre_post_processors(env_config, policy.config)
-    envs, env = _vector_env(env_config)
+    env_config, envs, env = lerobot_env_for(policy, episode_length=8)
+    processors = (*make_env_pre_post_processors(env_config, policy.config), preprocessor, postprocessor)
     try:
-        with torch.no_grad(), per_step_bars_hidden():
-            lerobots = lerobot_rollout(env, policy, env_preprocessor, env_postprocessor, preprocessor, postprocessor,
+        with torch.no_grad(), contextlib.redirect_stderr(io.StringIO()):  # a progress bar per step
+            lerobots = lerobot_rollout(env, policy, *processors,
                                        seeds=[10_000])["action"][0].numpy()
+            info = eval_policy(env, policy, *processors, n_episodes=2, start_seed=10_000)
     finally:
         close_envs(envs)
 
@@ -162,3 +173,6 @@ def test_lerobots_eval_loop_and_the_course_rollout_take_the_same_actions(tmp_pat
     sent = []
     run_episodes(Recorded(run), seeded_scenes("red", 1), episode_length=8, progress=False)
     assert lerobots.shape == (8, 6) and np.array_equal(np.stack(sent), lerobots)
+    ours = evaluate(run, n_episodes=2, episode_length=8)
+    assert ours.seeds == [episode["seed"] for episode in info["per_episode"]]
+    assert ours.successes == [bool(episode["success"]) for episode in info["per_episode"]]

@@ -106,6 +106,19 @@ def test_an_export_elsewhere_is_found_by_lerobot_and_the_deploy_server(run, tmp_
     assert chunk.shape == (CHUNK, 6)
 
 
+def test_the_server_serves_the_vla_as_lerobots_policy_with_the_models_own_chunk(run):
+    """One wrapper serves every policy: the VLA goes through LeRobot's interface, and its chunk is VLAPolicy's."""
+    served = load_chunk_policy("vla", run / "best")  # a model folder, not exported: exported on the fly
+    assert served.name == "course_vla" and served.chunk_size == CHUNK
+    assert served.features["front"]["shape"] == [None, None, 3]  # the VLA resizes any frame itself
+    rng = np.random.default_rng(1)
+    frame = rng.integers(0, 256, (120, 160, 3), dtype=np.uint8)
+    state = rng.uniform(-20, 20, 6).astype(np.float32)
+    chunk = served.predict_chunk({"front": frame, "state": state}, TASK)
+    reference = VLAPolicy.from_folder(run / "best").generate(frame[None], [TASK], state[None])[0]
+    np.testing.assert_array_equal(chunk, reference.astype(np.float32))  # LeRobot's actions are float32
+
+
 def test_a_folder_that_is_not_a_run_gets_one_line_naming_the_fix(run, tmp_path, capsys):
     assert export.main([str(tmp_path)]) == 2
     error = capsys.readouterr().err.splitlines()[0]

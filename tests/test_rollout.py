@@ -159,3 +159,33 @@ class HoldWithItsOwnSquareInputSize(Hold):
 def test_a_policy_s_own_image_size_attribute_is_not_taken_for_the_render_size():
     outcomes = run_episodes(HoldWithItsOwnSquareInputSize(), seeded_scenes("red", 1), episode_length=2, progress=False)
     assert outcomes[0].steps == 2
+
+
+class Records(Hold):
+    """Holds still and keeps every batch of observations it was given."""
+
+    def __init__(self):
+        self.observations = []
+
+    def act(self, observations, tasks, active):
+        self.observations.append(observations)
+        return super().act(observations, tasks, active)
+
+
+class ReadsTheCubePose(Records):
+    """A privileged policy: it asks for the task cube's true pose, as ACT trained on the cube pose does."""
+
+    privileged_state = True
+
+
+def test_a_privileged_policy_is_given_the_pose_of_the_cube_its_task_names():
+    scenes = [Scene(3, "green", ("green", "blue")), Scene(4, "red", ("red", "yellow"))]
+    privileged, camera_only = ReadsTheCubePose(), Records()
+    for policy in (privileged, camera_only):
+        run_episodes(policy, scenes, image_size=(24, 32), episode_length=2, progress=False)
+    for row, scene in enumerate(scenes):
+        sim = SO100Sim()
+        sim.reset(scene.seed, cube_color=scene.cube_color, cubes=scene.cubes)
+        pose = privileged.observations[0]["environment_state"][row]
+        np.testing.assert_allclose(pose, sim.cube_pose(scene.cube_color), atol=1e-6)
+    assert "environment_state" not in camera_only.observations[0]

@@ -1,7 +1,8 @@
 """What the policy server can serve: any model that turns one observation into a chunk of actions.
 
 Every policy is wrapped in one small interface, :class:`ChunkPolicy`, so the server never needs to
-know whether ACT, SmolVLA or the course's VLA sits behind it. A policy also says which observation
+know whether ACT, SmolVLA or the course's VLA sits behind it; and every trained model, the course's VLA
+included (as LeRobot's policy type ``course_vla``), is loaded by one wrapper, :class:`LeRobotChunkPolicy`. A policy also says which observation
 it needs (:attr:`ChunkPolicy.features`): the server checks every request against it, so a camera at
 the wrong resolution is refused with a sentence that says so, not answered with nonsense actions.
 
@@ -59,47 +60,32 @@ class DummyPolicy:
 
 
 class LeRobotChunkPolicy:
-    """A LeRobot checkpoint (ACT, Diffusion, SmolVLA; a LoRA one merged) with its saved processors.
+    """Any LeRobot policy folder -- ACT, Diffusion, SmolVLA (a LoRA one merged), the course's VLA exported as
+    ``course_vla`` -- with its saved processors.
 
     Built on :class:`course_lib.rollout.LeRobotBatchPolicy`, so the server feeds the model exactly as
     the course's evaluation does: the ``front`` frame goes to every camera the policy was trained with.
+    A policy that resizes camera frames itself (``resizes_camera_frames``: the course's VLA) takes any size.
     """
 
     def __init__(self, checkpoint: str | Path, device: str = "cpu"):
         from course_lib.rollout import LeRobotBatchPolicy
 
         self.batch_policy = LeRobotBatchPolicy(Path(checkpoint), device)
-        config = self.batch_policy.policy.config
-        self.name = config.type
-        self.chunk_size = _predicted_steps(config)
-        self.features = lerobot_features(config.input_features)
+        policy = self.batch_policy.policy
+        self.name = policy.config.type
+        self.chunk_size = _predicted_steps(policy)
+        self.features = lerobot_features(policy.config.input_features,
+                                         any_image_size=getattr(policy, "resizes_camera_frames", False))
 
     def predict_chunk(self, observation: dict[str, np.ndarray], instruction: str) -> np.ndarray:
         batch = {name: array[None] for name, array in observation.items()}
         return self.batch_policy.chunk(batch, [instruction])[0]
 
 
-class VLAChunkPolicy:
-    """The course's VLA (notebook 04b), LoRA merged into its weights, one generation per request."""
-
-    name = "vla"
-
-    def __init__(self, folder: str | Path):
-        from course_lib.vla.policy import VLAPolicy
-
-        self.vla = VLAPolicy.from_folder(Path(folder))
-        self.chunk_size = self.vla.chunk_size
-        self.features = {"state": {"dtype": "float32", "shape": [N_JOINTS]},
-                         self.vla.camera: {"dtype": "uint8", "shape": [ANY_SIZE, ANY_SIZE, 3]}}
-
-    def predict_chunk(self, observation: dict[str, np.ndarray], instruction: str) -> np.ndarray:
-        frames, states = observation[self.vla.camera][None], observation["state"][None]
-        return self.vla.generate(frames, [instruction], states)[0]
-
-
 def load_chunk_policy(kind: str, path: str | Path | None = None, delay_s: float = 0.0) -> ChunkPolicy:
-    """The policy to serve: ``act`` (any LeRobot checkpoint), ``vla`` (a VLA run folder, or the folder its
-    ``course_lib.vla.lerobot_policy.export`` wrote) or ``dummy``."""
+    """The policy to serve: ``act`` (any LeRobot policy folder), ``vla`` (a course VLA: a run, a model folder such
+    as ``data/vla_base``, or the folder ``course_lib.vla.lerobot_policy.export`` wrote) or ``dummy``."""
     if kind not in POLICY_KINDS:
         raise ValueError(f"unknown policy kind {kind!r}; kinds: {', '.join(POLICY_KINDS)}")
     if kind == "dummy":
@@ -108,20 +94,37 @@ def load_chunk_policy(kind: str, path: str | Path | None = None, delay_s: float 
         raise ValueError(f"the {kind!r} policy is loaded from a folder: pass its path (--policy PATH)")
     if kind == "act":
         return LeRobotChunkPolicy(path)
+    return served_vla(Path(path))
+
+
+def served_vla(folder: Path) -> LeRobotChunkPolicy:
+    """A course VLA through LeRobot's interface (policy type ``course_vla``), like every other served policy.
+
+    An exported folder loads as it is; a run or model folder is exported first into a folder that lives
+    only while the model loads (its weights stay where they are and are read once).
+    """
+    import tempfile
+
     from course_lib.vla.lerobot_policy.configuration_course_vla import vla_model_folder
+    from course_lib.vla.lerobot_policy.export import export_lerobot_folder
 
-    return VLAChunkPolicy(vla_model_folder(Path(path)))
+    if vla_model_folder(folder) != folder:
+        return LeRobotChunkPolicy(folder)
+    with tempfile.TemporaryDirectory(prefix="course-vla-") as scratch:
+        return LeRobotChunkPolicy(export_lerobot_folder(folder, Path(scratch) / "policy"))
 
 
-def lerobot_features(input_features: dict[str, Any]) -> Features:
-    """A LeRobot config's inputs as the server's features: images ``(3, H, W)`` become ``(H, W, 3)`` uint8."""
+def lerobot_features(input_features: dict[str, Any], any_image_size: bool = False) -> Features:
+    """A LeRobot config's inputs as the server's features: images ``(3, H, W)`` become ``(H, W, 3)`` uint8
+    (``(any, any, 3)`` with ``any_image_size``)."""
     features: Features = {}
     for key, feature in input_features.items():
         if key == "observation.state":
             features["state"] = {"dtype": "float32", "shape": list(feature.shape)}
         elif key.startswith("observation.images."):
             channels, height, width = feature.shape
-            camera = {"dtype": "uint8", "shape": [height, width, channels]}
+            size = [ANY_SIZE, ANY_SIZE] if any_image_size else [height, width]
+            camera = {"dtype": "uint8", "shape": [*size, channels]}
             if features.setdefault("front", camera) != camera:
                 raise ValueError(f"the checkpoint's cameras have different sizes ({key}: {height}x{width}); the "
                                  "server sends one front frame to all of them: train with one size")
@@ -135,9 +138,13 @@ def lerobot_features(input_features: dict[str, Any]) -> Features:
     return features
 
 
-def _predicted_steps(config: Any) -> int:
-    """Steps per predicted chunk: Diffusion plans a horizon but hands out only ``n_action_steps`` of it."""
-    return config.n_action_steps if config.type == "diffusion" else config.chunk_size
+def _predicted_steps(policy: Any) -> int:
+    """Steps per predicted chunk: Diffusion plans a horizon but hands out only ``n_action_steps`` of it; the
+    course's VLA knows its own chunk (its LeRobot config holds no sizes)."""
+    config = policy.config
+    if config.type == "diffusion":
+        return config.n_action_steps
+    return getattr(policy, "chunk_size", None) or config.chunk_size
 
 
 def features_of(observation: dict[str, np.ndarray]) -> Features:

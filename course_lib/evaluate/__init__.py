@@ -1,6 +1,7 @@
 """Does the trained policy actually solve the task, and when it fails, why? One module per idea:
 
-- :mod:`~course_lib.evaluate.success_rate`: LeRobot's own ``eval_policy`` on the simulated env;
+- :mod:`~course_lib.evaluate.success_rate`: a checkpoint's success rate on seeded scenes (and its videos),
+  run by :mod:`course_lib.rollout`, whose actions are LeRobot's ``eval_policy``'s bit for bit;
 - :mod:`~course_lib.evaluate.stats`: the success rate's 95 % Wilson interval;
 - :mod:`~course_lib.evaluate.paired`: two policies on the same seeds, compared (exact McNemar test);
 - :mod:`~course_lib.evaluate.failures`: why an episode failed and where the jaws first closed, from the
@@ -44,24 +45,16 @@ from course_lib.evaluate.outcomes import Trial, TrialLog, outcome_widget
 from course_lib.evaluate.paired import PairedComparison, mcnemar_exact, paired_comparison
 from course_lib.evaluate.plots import plot_failure_modes, plot_first_close, plot_success_rates
 from course_lib.evaluate.stats import EvalResult, wilson_interval
-from course_lib.evaluate.success_rate import (
-    check_episode_counts,
-    env_config_for,
-    episode_frames,
-    evaluate,
-    evaluate_vla,
-    first_episode_camera,
-    per_step_bars_hidden,
-)
+from course_lib.evaluate.success_rate import check_episode_counts, episode_frames, evaluate, film_episode
 from course_lib.scenes import DEFAULT_START_SEED
 
 __all__ = [
     "CHECKPOINT_LINKS", "DEFAULT_START_SEED", "FAILURE_MODES", "PRETRAINED_MODEL_DIR", "RUN_FILE", "EvalResult",
     "Failure", "FirstClose", "GroundTruth", "LatencyReport", "OfflineError", "PairedComparison", "Trial", "TrialLog",
-    "check_episode_counts", "classify_failure", "count_failures", "env_config_for", "episode_frames", "evaluate",
-    "evaluate_vla", "first_close", "first_episode_camera", "is_vla_run", "load_merged_adapter", "load_policy", "main",
+    "check_episode_counts", "classify_failure", "count_failures", "episode_frames", "evaluate", "film_episode",
+    "first_close", "is_vla_run", "load_merged_adapter", "load_policy", "main",
     "mcnemar_exact", "measure_latency", "offline_error", "outcome_widget", "paired_comparison",
-    "per_step_bars_hidden", "plot_failure_modes", "plot_first_close", "plot_latency", "plot_offline_vs_success",
+    "plot_failure_modes", "plot_first_close", "plot_latency", "plot_offline_vs_success",
     "plot_success_rates",
     "resolve_checkpoint", "sim_observations", "wilson_interval",
 ]

@@ -1,8 +1,9 @@
 """``python -m course_lib.evaluate``: the success rate of a trained policy, from the shell.
 
-``python -m course_lib.evaluate <run> [--episodes N]`` runs LeRobot's ``eval_policy`` as always;
-``--policy <run|expert|random> --suite <standard|spatial|grounding|language|visual>`` runs a named suite through
-``course_lib.rollout`` and also counts why episodes failed (``failures_<mode>=`` lines).
+``python -m course_lib.evaluate <run> [--episodes N] [--videos K --videos-dir D]`` prints the success rate on
+the standard seeded scenes; ``--policy <run|expert|random> --suite <standard|spatial|grounding|language|visual|…>``
+runs a named suite and also counts why episodes failed (``failures_<mode>=`` lines). Both run the episodes
+through :mod:`course_lib.rollout`, the course's one rollout engine.
 """
 
 from __future__ import annotations
@@ -103,11 +104,12 @@ def _run_suite(args) -> int:
 
 def successes_by_variant(outcomes) -> dict[str, str]:
     """``variant_<name>="k/n"`` for each variant of a suite that names them (``visual``), else nothing."""
-    counts: dict[str, list[int]] = {}
-    for outcome in outcomes:
-        if outcome.scene.variant is not None:
-            counts.setdefault(outcome.scene.variant, []).append(int(outcome.success))
-    return {f"variant_{name}": f"{sum(flags)}/{len(flags)}" for name, flags in counts.items()}
+    from course_lib.evaluate.variants import ALL_SCENES, by_variant  # imports the simulator: not for --help
+
+    if all(outcome.scene.variant is None for outcome in outcomes):
+        return {}
+    return {f"variant_{name}": f"{sum(result.successes)}/{len(result.successes)}"
+            for name, result in by_variant(outcomes).items() if name != ALL_SCENES}
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -60,11 +60,12 @@ class RandomPolicy:
 
 
 def suite_policy(name: str, scenes, seed: int = 0, n_action_steps: int | None = None,
-                 temporal_ensemble: float | None = None, base_dir: Path | None = None):
+                 temporal_ensemble: float | None = None, base_dir: Path | None = None, device: str = "cpu"):
     """``expert``, ``random`` or a checkpoint folder (LeRobot or course VLA) as a BatchPolicy for ``scenes``.
 
     ``n_action_steps`` and ``temporal_ensemble`` are inference settings of a LeRobot checkpoint
-    (see :func:`~course_lib.evaluate.checkpoints.load_policy`); ``base_dir`` the base of a LoRA checkpoint.
+    (see :func:`~course_lib.evaluate.checkpoints.load_policy`); ``base_dir`` the base of a LoRA checkpoint;
+    ``device`` where a LeRobot checkpoint runs (the course's VLA runs on the CPU).
     """
     if name in ("expert", "random") and (n_action_steps, temporal_ensemble, base_dir) != (None, None, None):
         raise ValueError(f"--n-action-steps, --temporal-ensemble and --base-dir set how a trained checkpoint loads and "
@@ -82,5 +83,5 @@ def suite_policy(name: str, scenes, seed: int = 0, n_action_steps: int | None = 
     resolve_checkpoint(Path(name))  # a wrong path fails before torch loads
     from course_lib.rollout import LeRobotBatchPolicy
 
-    return LeRobotBatchPolicy(Path(name), n_action_steps=n_action_steps, temporal_ensemble=temporal_ensemble,
-                              base_dir=base_dir)
+    return LeRobotBatchPolicy(Path(name), device=device, n_action_steps=n_action_steps,
+                              temporal_ensemble=temporal_ensemble, base_dir=base_dir)

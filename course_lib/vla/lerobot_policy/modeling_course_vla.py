@@ -25,6 +25,8 @@ from course_lib.vla.policy import VLAPolicy
 class CourseVLAPolicy(PreTrainedPolicy):
     config_class = CourseVLAConfig
     name = TYPE
+    resizes_camera_frames = True
+    """The VLA resizes any camera frame to its own image size: a server need not insist on one."""
 
     def __init__(self, config: CourseVLAConfig, vla: VLAPolicy | None = None, **kwargs):
         """``vla`` is the loaded model; ``kwargs`` (dataset statistics from lerobot-train) have no use here."""
@@ -50,6 +52,11 @@ class CourseVLAPolicy(PreTrainedPolicy):
                                     f"(no {RUN_FILE}): run `{EXPORT_COMMAND} <run>` again for where the run is now")
         vla = VLAPolicy.from_folder(model, n_action_steps=config.n_action_steps)
         return cls(config, vla).to(config.device).eval()
+
+    @property
+    def chunk_size(self) -> int:
+        """Actions per predicted chunk: the model's own (the LeRobot config holds no sizes)."""
+        return self.vla.chunk_size
 
     def get_optim_params(self) -> dict:
         raise NotImplementedError(TRAIN_ELSEWHERE)
