@@ -176,3 +176,17 @@ def test_lerobots_eval_loop_and_the_course_rollout_take_the_same_actions(tmp_pat
     ours = evaluate(run, n_episodes=2, episode_length=8)
     assert ours.seeds == [episode["seed"] for episode in info["per_episode"]]
     assert ours.successes == [bool(episode["success"]) for episode in info["per_episode"]]
+
+
+@pytest.mark.parametrize(("module", "name", "says"), [
+    ("course_lib.evaluate", "evaluate_vla", "evaluate(<VLA run>"),
+    ("course_lib.evaluate", "per_step_bars_hidden", "course_lib.rollout"),
+    ("course_lib.deploy.policies", "VLAChunkPolicy", "load_chunk_policy('vla'"),
+])
+def test_a_name_removed_with_the_second_engine_says_where_its_job_went(module, name, says):
+    import importlib
+
+    with pytest.raises(ImportError, match="was removed") as error:
+        exec(f"from {module} import {name}", {})
+    assert says in str(error.value)
+    assert not hasattr(importlib.import_module(module), "no_such_name")

@@ -215,3 +215,10 @@ def _value_problem(name: str, array: np.ndarray) -> str | None:
             return (f"{name!r} holds {non_finite} NaN or infinite value{'s' if non_finite > 1 else ''}: check what "
                     "fills it (a servo that did not answer, a division by zero) before asking for actions")
     return None
+
+
+def __getattr__(name: str):
+    if name == "VLAChunkPolicy":  # ImportError: `from ... import` would replace an AttributeError's words
+        raise ImportError("course_lib.deploy.policies.VLAChunkPolicy was removed: the VLA is served as LeRobot's "
+                             "course_vla policy; use load_chunk_policy('vla', <run or model folder>)")
+    raise AttributeError(f"module 'course_lib.deploy.policies' has no attribute {name!r}")

@@ -58,3 +58,19 @@ __all__ = [
     "plot_success_rates",
     "resolve_checkpoint", "sim_observations", "wilson_interval",
 ]
+
+
+MOVED = {
+    "evaluate_vla": "evaluate() now runs a course VLA too: call evaluate(<VLA run>, ...)",
+    "env_config_for": "the course no longer builds LeRobot envs to evaluate; course_lib.rollout runs every episode "
+                      "(tests/test_evaluate.py shows LeRobot's env for a policy)",
+    "first_episode_camera": "videos come from course_lib.rollout.episode_video (no auto-reset to work around)",
+    "per_step_bars_hidden": "course_lib.rollout draws one bar per evaluation, not one per step: nothing to hide",
+}
+"""Names this package exported before it had one rollout engine, and where their job is done now."""
+
+
+def __getattr__(name: str):
+    if name in MOVED:  # ImportError, not AttributeError: `from ... import` would replace an AttributeError's words
+        raise ImportError(f"course_lib.evaluate.{name} was removed: {MOVED[name]}")
+    raise AttributeError(f"module 'course_lib.evaluate' has no attribute {name!r}")

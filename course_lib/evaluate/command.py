@@ -67,6 +67,8 @@ def _main(argv: list[str]) -> int:
                       videos_dir=args.videos_dir, n_videos=args.videos, n_action_steps=args.n_action_steps,
                       temporal_ensemble=args.temporal_ensemble, base_dir=args.base_dir)
     print(result)
+    for path in result.video_paths:
+        print(f"video: {path}")
     print(json.dumps({"successes": sum(result.successes), "n": len(result.successes),
                       "success_rate": result.success_rate, "interval": result.interval}))
     return 0
