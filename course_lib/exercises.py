@@ -3,6 +3,9 @@
 Each checker takes the learner's answer and prints one line: ``✓`` right, ``✗`` wrong (with a
 hint), or ``…`` not attempted yet (the answer is still ``None``). It returns whether the answer is
 right, and never raises, so a notebook always runs top to bottom — a workshop can start anywhere.
+
+A hint points at the idea and at the usual mistake, never at the answer or a line to copy; each
+checker rejects the mistake its hint warns about (``tests/test_exercises.py`` feeds it to every one).
 """
 
 from __future__ import annotations
@@ -21,7 +24,8 @@ def report_answer(ok: bool | None, success: str, hint: str) -> bool:
 
 def check_wrist_frame(frame: np.ndarray | None, height: int, width: int) -> bool:
     """00_setup, exercise 1: a wrist-camera frame at the scale's size."""
-    hint = 'render with sim.render("wrist", height, width); the result is an (H, W, 3) uint8 array'
+    hint = ("the simulator draws any of its cameras by name, at the size you ask for; ask for this scale's size, "
+            "not the camera's full resolution")
     if frame is None:
         return report_answer(None, "", hint)
     frame = np.asarray(frame)
@@ -31,8 +35,8 @@ def check_wrist_frame(frame: np.ndarray | None, height: int, width: int) -> bool
 
 def check_pan_angle(measured_pan_deg: float | None, commanded_deg: float = 45.0) -> bool:
     """00_setup, exercise 2: the shoulder reached the commanded pan angle (in degrees)."""
-    hint = (f"step the env with an action whose first value (shoulder_pan, degrees) is {commanded_deg:g} "
-            "for about a second, then read obs['agent_pos'][0]")
+    hint = ("LeRobot's joint units are degrees, not radians; and a motor needs time to reach its target: keep "
+            "sending the same action, then read the joint state the last step returned")
     if measured_pan_deg is None:
         return report_answer(None, "", hint)
     error = abs(float(measured_pan_deg) - commanded_deg)
@@ -41,8 +45,8 @@ def check_pan_angle(measured_pan_deg: float | None, commanded_deg: float = 45.0)
 
 def check_resumed_recording(report, previous_total: int) -> bool:
     """02_record, exercise 1: two more episodes appended to the course dataset."""
-    hint = ("more_config = course_record_config(config); more_config.num_episodes = 2; more_config.resume = True; "
-            "more = record_demonstrations(more_config)  (a new name: later cells still need `config`)")
+    hint = ("without resume the recorder starts the dataset over (and refuses a folder that exists); keep the "
+            "course's settings under their own name, since later cells still read them")
     if report is None:
         return report_answer(None, "", hint)
     ok = report.kept == 2 and report.total_episodes == previous_total + 2
@@ -51,7 +55,8 @@ def check_resumed_recording(report, previous_total: int) -> bool:
 
 def check_spoiler_effects(answer: dict | None) -> bool:
     """02_record, exercise 2: which spoiler causes which failure."""
-    hint = "a cube moved after the expert planned is never reached; a gripper opened in mid-air lets the cube fall"
+    hint = ("ask when each spoiler strikes: before the jaws close on the cube, or while the arm carries it; "
+            "the failure names say which moment they judge")
     if answer is None:
         return report_answer(None, "", hint)
     ok = answer == {"nudged_cube": "missed_grasp", "dropped_cube": "dropped_cube"}
@@ -72,8 +77,8 @@ def pan_swings(dataset) -> np.ndarray:
 
 def check_widest_pan_swing(answer: int | None, dataset) -> bool:
     """03_inspect, exercise 1: the episode whose ``shoulder_pan`` target spans the widest range."""
-    hint = ('episode_frames(dataset, ep)["action"][:, 0] is episode ep\'s shoulder_pan target; its max − min is '
-            "the swing; np.argmax over the episodes' swings gives the index")
+    hint = ("a swing is the range a target covers in one episode, its largest value minus its smallest, not its "
+            "largest value; compare that range across the episodes")
     if answer is None:
         return report_answer(None, "", hint)
     swings = pan_swings(dataset)
@@ -84,8 +89,8 @@ def check_widest_pan_swing(answer: int | None, dataset) -> bool:
 
 def check_spoiled_tracking(tracking_ok: bool | None) -> bool:
     """03_inspect, exercise 2: the tracking check must fail on spoiled actions."""
-    hint = ("spoiled = dict(first); spoiled['action'] = first['action'].copy(); spoiled['action'][:, 2] += 30; "
-            "then call check_tracking on it")
+    hint = ("the check compares what was commanded with what the arm measured, with a tolerance: a spoiled "
+            "column must be off by far more than that; copy the arrays first, or later cells see the spoiled episode")
     if tracking_ok is None:
         return report_answer(None, "", hint)
     return report_answer(not tracking_ok, "the check caught the shifted elbow column", hint)
@@ -93,7 +98,8 @@ def check_spoiled_tracking(tracking_ok: bool | None) -> bool:
 
 def check_best_step(answer: int | None, result) -> bool:
     """04_finetune, exercise 1: the step of the kept checkpoint."""
-    hint = "the training result has best_step; the validation loss can rise again after it (over-fitting)"
+    hint = ("the run keeps the checkpoint of lowest validation loss, which need not be its last step: the "
+            "training result says which step that was")
     if answer is None:
         return report_answer(None, "", hint)
     return report_answer(int(answer) == result.best_step, f"step {result.best_step} had the lowest validation loss", hint)
@@ -101,7 +107,8 @@ def check_best_step(answer: int | None, result) -> bool:
 
 def check_wilson(interval) -> bool:
     """04_finetune, exercise 2: the 95 % Wilson interval of 8/10."""
-    hint = "wilson_interval(8, 10) from course_lib.evaluate; it is wide: (0.49, 0.94)"
+    hint = ("use the interval this course reports rates with; the textbook p ± 1.96·√(p(1−p)/n) is wrong for few "
+            "episodes (for 8/10 it even passes 100 %)")
     if interval is None:
         return report_answer(None, "", hint)
     low, high = interval
@@ -113,8 +120,8 @@ def check_mcnemar_by_hand(p_value: float | None, only_a: int, only_b: int) -> bo
     """05_evaluate, exercise 1: the exact McNemar p-value of a discordant split, computed by hand."""
     from course_lib.evaluate import mcnemar_exact
 
-    hint = (f"under 'no difference' each of the {only_a + only_b} discordant episodes is a fair coin: add "
-            f"comb(n, k) / 2**n for k = 0 … min(only_a, only_b), then double it (at most 1)")
+    hint = ("only the discordant episodes carry information, each a fair coin if the policies are equally good; "
+            "the p-value is the chance of a split at least this lopsided in either direction, not in one")
     if p_value is None:
         return report_answer(None, "", hint)
     expected = mcnemar_exact(only_a, only_b)
@@ -132,8 +139,8 @@ def check_episodes_for_width(n_episodes: int | None, half_width: float = 0.10) -
         return (high - low) / 2
 
     expected = next(n for n in range(2, 10_000, 2) if width(n) <= half_width)
-    hint = (f"try even n = 10, 50, 100 with low, high = wilson_interval(n // 2, n) and narrow down the smallest n "
-            f"whose (high − low) / 2 is at most {half_width:g}")
+    hint = (f"the interval narrows like 1/√n: try a few even n, then home in on the smallest whose half-width is at "
+            f"most {half_width:g}; the normal approximation's n is not the Wilson interval's")
     if n_episodes is None:
         return report_answer(None, "", hint)
     return report_answer(int(n_episodes) == expected,
@@ -142,15 +149,33 @@ def check_episodes_for_width(n_episodes: int | None, half_width: float = 0.10) -
 
 def check_action_token(answer: int | None, action_tok, value: float, joint: int) -> bool:
     """04b_finetune_vla, exercise 1: the token id of one joint value, by OpenVLA's rule, by hand."""
-    hint = ("normalise with the joint's q01/q99 (action_tok.low, action_tok.high) to [−1, 1], clipped; OpenVLA's 256 "
-            "edges are np.linspace(−1, 1, 256), np.digitize says which interval, and the token counts down from the "
-            "end of the vocabulary")
+    hint = ("first put the value on [−1, 1] with the joint's 1st and 99th percentiles; OpenVLA's bins then fill "
+            "the very end of the vocabulary counting down, so a higher bin is a lower token id")
     if answer is None:
         return report_answer(None, "", hint)
     others_at_low = np.array(action_tok.low, dtype=float)
     others_at_low[joint] = value
     expected = int(action_tok.bins_to_tokens(action_tok.encode_bins(others_at_low))[joint])
     return report_answer(int(answer) == expected, f"{value:g} on joint {joint} is token {expected}", hint)
+
+
+def with_grouped_key_value_heads(model, kv_heads: int | None = None):
+    """A fresh copy of a course VLA base whose language model shares ``kv_heads`` key/value heads (default: half
+    its query heads) among its query heads: grouped-query attention, as in the course's SmolVLM (4 query heads,
+    2 key/value heads).
+
+    For 04b's LoRA exercise: in the course's own base every head has its own keys and values, so counting
+    k and v as wide as q would go unnoticed there. The weights are random: only the shapes matter.
+    """
+    import copy
+
+    config = copy.deepcopy(model.config)
+    heads = config.text_config.num_attention_heads
+    kv_heads = kv_heads or max(1, heads // 2)
+    if heads % kv_heads:
+        raise ValueError(f"{heads} query heads cannot share {kv_heads} key/value heads evenly: pick a divisor of {heads}")
+    config.text_config.num_key_value_heads = kv_heads
+    return type(model)(config)
 
 
 def check_lora_count(answer: int | None, model, rank: int = 8) -> bool:
@@ -160,9 +185,9 @@ def check_lora_count(answer: int | None, model, rank: int = 8) -> bool:
     from course_lib.vla.base import count_parameters
     from course_lib.vla.lora import LoraSettings, add_lora
 
-    hint = ("each adapted d_in×d_out projection adds r·(d_in + d_out) parameters (A is r×d_in, B is d_out×r); "
-            "count q, k, v, o in every language-model layer (model.config.text_config: hidden_size, "
-            "num_hidden_layers, num_key_value_heads)")
+    hint = ("LoRA puts two thin matrices beside each adapted projection, one from its input down to r numbers and "
+            "one from those up to its output; with grouped key/value heads k and v are narrower than q and o, so "
+            "read each projection's own sizes, not the hidden size")
     if answer is None:
         return report_answer(None, "", hint)
     expected = count_parameters(add_lora(copy.deepcopy(model), LoraSettings(r=rank)))[0]

@@ -21,7 +21,8 @@ BODY_MOTORS = tuple(motor for motor in MOTOR_NAMES if motor != "gripper")
 
 def check_degrees(answer: float | None, raw_ticks: int, motor_calibration: MotorCalibration) -> bool:
     """Exercise 1: a raw reading turned into LeRobot's degrees by hand."""
-    hint = "mid = (range_min + range_max) / 2, then degrees = (raw - mid) * 360 / 4095"
+    hint = ("LeRobot counts degrees from the middle of the range the calibration recorded, not from tick 0 or from "
+            "range_min; a full turn is the encoder's 0 … 4095 ticks")
     if answer is None:
         return report_answer(None, "", hint)
     middle = (motor_calibration.range_min + motor_calibration.range_max) / 2
