@@ -408,3 +408,32 @@ def test_load_quantized_without_bits_points_at_full_precision(tmp_path):
 
     with pytest.raises(ValueError, match="load_base"):
         load_quantized(tmp_path, None)
+
+
+def test_a_resnet_base_can_keep_the_cameras_frames_whole(tmp_path, tokenizer, tokenizers):
+    """image_width: the 96 x 128 camera frame is not squeezed to a square; the ResNet gives a wider grid (ACT's)."""
+    from course_lib.vla.data import resize_frames
+    from course_lib.vla.prompt import model_image_shape
+
+    wide = BaseModelConfig.from_dict({**CONFIG.to_dict(), "image_width": 96})  # 64 x 96 pixels: 2 x 3 cells
+    assert wide.image_shape == (64, 96) and wide.image_tokens == 6
+    assert BaseModelConfig.from_dict(json.loads(json.dumps(wide.to_dict()))) == wide
+    processor = build_processor(wide, tokenizer)
+    folder = save_base(tmp_path / "wide", build_base_model(wide, tokenizer), processor, *tokenizers,
+                       metadata={"seed": 0}, config=wide)
+    model, reloaded, action_tok, state_tok = load_base(folder)
+    assert load_model_config(folder) == wide and model_image_shape(reloaded) == (64, 96)
+    camera = np.random.default_rng(0).integers(0, 256, (2, 96, 128, 3), dtype=np.uint8)
+    images = resize_frames(camera, model_image_shape(reloaded))
+    assert images.shape == (2, 64, 96, 3)
+    encoded = reloaded(images=list(images), text=[f"{IMAGE}In:"] * 2, return_tensors="pt")
+    assert int((encoded.input_ids[0] == reloaded.tokenizer.convert_tokens_to_ids(IMAGE)).sum()) == 6
+    actions = generate_actions(model, reloaded, state_tok, action_tok, images, [INSTRUCTION] * 2, np.zeros((2, 6)),
+                               chunk_size=2)
+    assert actions.shape == (2, 2, 6)
+    with pytest.raises(ValueError, match="pass the BaseModelConfig"):
+        save_base(tmp_path / "unknown", model, reloaded, action_tok, state_tok, metadata={})  # sizes not readable
+    with pytest.raises(ValueError, match="vit tower takes square images"):
+        BaseModelConfig(vision_tower="vit", image_size=32, patch_size=8, image_width=48)
+    with pytest.raises(ValueError, match="image_width=100 is not a multiple"):
+        BaseModelConfig.from_dict({**CONFIG.to_dict(), "image_width": 100})

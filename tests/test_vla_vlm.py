@@ -371,3 +371,18 @@ def test_a_render_puts_the_arm_and_a_cube_exactly_where_it_says():
     sim.advance(0.2)  # it rests on the bin's floor, it does not fall through
     assert sim._cube_in_bin("blue") and not sim._cube_in_bin("red")
     sim.close()
+
+
+def test_a_vlm_stage_on_whole_camera_frames_pretrains_a_policy_that_reads_them(small_shards, good_root, tmp_path):
+    """image_width: the renders, the dataset frames and the policy's camera frames all keep their 3:4 shape."""
+    wide = BaseModelConfig.from_dict({**TINY.to_dict(), "image_width": 96})
+    vlm = train_vlm(vlm_config(tmp_path / "vlm", steps=2, model=wide), progress=False)
+    assert load_model_config(vlm.best_dir) == wide and np.isfinite(vlm.history[-1]["seeing_mm_mean"])
+    config = VLATrainConfig(output_dir=tmp_path / "pretrain", regime="pretrain", dataset_roots=[good_root],
+                            init_dir=vlm.best_dir, steps=1, batch_size=4, eval_every=1, warmup_steps=1,
+                            max_val_frames=8, cache_dir=tmp_path / "frames", head="oft")
+    policy = VLAPolicy.from_folder(train_vla(config, progress=False).best_dir)
+    assert policy.image_size == (64, 96)
+    policy.reset(2)
+    camera = {"front": np.zeros((2, 96, 128, 3), np.uint8), "state": np.zeros((2, 6), np.float32)}
+    assert policy.act(camera, ["pick the red cube and place it in the bin"] * 2).shape == (2, 6)

@@ -63,16 +63,16 @@ def _base_folder(args: argparse.Namespace, scratch: Path) -> Path:
     return scratch
 
 
-def _inputs(action_tok, image_size: int, batch: int, chunk: int, seed: int = 0):
+def _inputs(action_tok, image_shape: tuple[int, int], batch: int, chunk: int, seed: int = 0):
     rng = np.random.default_rng(seed)
     low, high = action_tok.low, action_tok.high
-    images = rng.integers(0, 256, (batch, image_size, image_size, 3), dtype=np.uint8)
+    images = rng.integers(0, 256, (batch, *image_shape, 3), dtype=np.uint8)
     states = rng.uniform(low, high, (batch, len(low)))
     actions = rng.uniform(low, high, (batch, chunk, len(low)))
     return images, ["pick the green cube and place it in the bin"] * batch, states, actions
 
 
-def lora_step_ms(model, processor, state_tok, action_tok, image_size: int, args) -> float:
+def lora_step_ms(model, processor, state_tok, action_tok, image_size: tuple[int, int], args) -> float:
     import torch
 
     from course_lib.vla.prompt import build_batch
@@ -92,7 +92,7 @@ def lora_step_ms(model, processor, state_tok, action_tok, image_size: int, args)
     return 1000 * statistics.median(times[3:])  # the first steps warm up allocators and caches
 
 
-def generate_hz(model, processor, state_tok, action_tok, image_size: int, args, head=None) -> float:
+def generate_hz(model, processor, state_tok, action_tok, image_size: tuple[int, int], args, head=None) -> float:
     """Chunks per second at batch 1: token decoding, or one pass through ``head`` (OFT) when given."""
     from functools import partial
 
@@ -202,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.manual_seed(0)
     with tempfile.TemporaryDirectory() as scratch:
         folder = _base_folder(args, Path(scratch))
-        image_size = load_model_config(folder).image_size
+        image_size = load_model_config(folder).image_shape
         model, processor, action_tok, state_tok = load_base(folder)
         peft_model = add_lora(model, LoraSettings())
         trainable, total = count_parameters(peft_model)

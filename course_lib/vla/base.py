@@ -81,6 +81,10 @@ class BaseModelConfig:
     vision_tower: str = "resnet"
     """``"resnet"`` (timm ResNet-18, narrowed by ``resnet_channels``) or ``"vit"`` (SigLIP); see the module doc."""
     image_size: int = 96
+    """Height of the model's input image (and its width unless ``image_width`` says otherwise)."""
+    image_width: int | None = None
+    """``None``: square images. 128 with ``image_size=96`` keeps the cameras' 96 x 128 frames whole (the ResNet
+    then gives ACT's 3 x 4 grid of tokens) instead of squeezing them to a square; the ResNet tower only."""
     resnet_channels: tuple[int, ...] = (32, 64, 128, 256)
     """Widths of the ResNet's four stages: half of ResNet-18's, 2.8 M parameters, 195 ms for a forward and
     backward pass of 16 images on one core (the full widths: 11.2 M, 570 ms)."""
@@ -104,9 +108,14 @@ class BaseModelConfig:
             raise ValueError(f"resnet_stride={self.resnet_stride} is not one of {RESNET_STRIDES}.")
         if self.vision_tower not in VISION_TOWERS:
             raise ValueError(f"vision_tower={self.vision_tower!r} is unknown; choose one of {', '.join(VISION_TOWERS)}.")
-        if self.image_size % self.token_stride:
-            raise ValueError(f"image_size={self.image_size} is not a multiple of the {self.vision_tower} tower's "
-                             f"{self.token_stride}-pixel token stride; use {self.token_stride * max(1, self.image_size // self.token_stride)}.")
+        if self.vision_tower == "vit" and self.image_width not in (None, self.image_size):
+            raise ValueError(f"the vit tower takes square images (SigLIP's position table is square): drop "
+                             f"image_width={self.image_width}, or use vision_tower='resnet'")
+        for name, pixels in (("image_size", self.image_size), ("image_width", self.image_shape[1])):
+            if pixels % self.token_stride:
+                raise ValueError(f"{name}={pixels} is not a multiple of the {self.vision_tower} tower's "
+                                 f"{self.token_stride}-pixel token stride; use "
+                                 f"{self.token_stride * max(1, pixels // self.token_stride)}.")
 
     @classmethod
     def tiny(cls, vision_tower: str = "resnet") -> BaseModelConfig:
@@ -122,9 +131,15 @@ class BaseModelConfig:
         return self.resnet_stride if self.vision_tower == "resnet" else self.patch_size
 
     @property
+    def image_shape(self) -> tuple[int, int]:
+        """``(height, width)`` of the model's input image."""
+        return self.image_size, self.image_width or self.image_size
+
+    @property
     def image_tokens(self) -> int:
         """How many ``<image>`` positions one image occupies: one per feature-map cell or patch."""
-        return (self.image_size // self.token_stride) ** 2
+        height, width = self.image_shape
+        return (height // self.token_stride) * (width // self.token_stride)
 
     def to_dict(self) -> dict:
         return asdict(self)
@@ -233,9 +248,10 @@ def build_processor(config: BaseModelConfig, tokenizer: PreTrainedTokenizerFast)
     """Image processor + tokenizer in one object, reloadable offline with ``AutoProcessor.from_pretrained``.
 
     The processor expands each ``<image>`` in the text to one token per patch (or ResNet cell),
-    ``(image_size/stride)^2``; LLaVA's processor serves both towers.
+    ``(height/stride) * (width/stride)``; LLaVA's processor serves both towers.
     """
-    image_processor = SiglipImageProcessor(size={"height": config.image_size, "width": config.image_size},
+    height, width = config.image_shape
+    image_processor = SiglipImageProcessor(size={"height": height, "width": width},
                                            image_mean=[0.5, 0.5, 0.5], image_std=[0.5, 0.5, 0.5])
     return LlavaProcessor(image_processor=image_processor, tokenizer=tokenizer, patch_size=config.token_stride,
                           vision_feature_select_strategy="full", num_additional_image_tokens=0, image_token=IMAGE)
@@ -266,7 +282,11 @@ def config_of(model: PreTrainedModel) -> BaseModelConfig:
                       text_heads=text.num_attention_heads, text_intermediate=text.intermediate_size)
     if vision.model_type == "timm_wrapper":
         stride = vision.model_args.get("output_stride", 32)
-        return BaseModelConfig(vision_tower="resnet", image_size=stride * round(model.config.image_seq_length ** 0.5),
+        side = round(model.config.image_seq_length ** 0.5)
+        if side * side != model.config.image_seq_length:  # a non-square grid: its height and width are not in the model
+            raise ValueError(f"this model's {model.config.image_seq_length} image tokens are not a square grid, so its "
+                             "image size cannot be read back from it: pass the BaseModelConfig that built it")
+        return BaseModelConfig(vision_tower="resnet", image_size=stride * side,
                                resnet_channels=tuple(vision.model_args["channels"]), resnet_stride=stride,
                                **text_sizes)
     return BaseModelConfig(vision_tower="vit", image_size=vision.image_size, patch_size=vision.patch_size,

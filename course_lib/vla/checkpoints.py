@@ -108,7 +108,7 @@ def save_model(folder: Path, config: VLATrainConfig, model_config: BaseModelConf
         save_adapter(model, partial)
         save_tokenizers(partial, action_tok, state_tok)
     else:
-        save_base(partial, model, processor, action_tok, state_tok, metadata=run_info)
+        save_base(partial, model, processor, action_tok, state_tok, metadata=run_info, config=model_config)
     if head is not None:
         from course_lib.vla.oft import save_head
 

@@ -103,13 +103,22 @@ def frame_problem(images: np.ndarray) -> str | None:
     return None
 
 
-def resize_frames(images: np.ndarray, size: int) -> np.ndarray:
-    """Resize ``(N, H, W, 3)`` uint8 frames to ``(N, size, size, 3)`` uint8, antialiased.
+ImageSize = int | tuple[int, int]
+"""A model's input image: ``(height, width)``, or one number for a square."""
+
+
+def frame_shape(size: ImageSize) -> tuple[int, int]:
+    """``(height, width)`` of an :data:`ImageSize`."""
+    return (size, size) if isinstance(size, int) else (int(size[0]), int(size[1]))
+
+
+def resize_frames(images: np.ndarray, size: ImageSize) -> np.ndarray:
+    """Resize ``(N, H, W, 3)`` uint8 frames to ``size`` (``(height, width)``, or one number for a square), antialiased.
 
     Training and the rollout policy both call this, so the model sees the same pixels in the
     simulator as in its dataset. Antialiasing matters when shrinking: without it thin edges (the
-    cube's outline) alias into different pixels depending on where they fall. A non-square frame
-    (the sim renders 96 × 128) is squeezed to a square, the same way every time.
+    cube's outline) alias into different pixels depending on where they fall. A model with square inputs
+    sees the sim's 96 × 128 frames squeezed to a square, the same way every time.
     """
     import torch
     import torch.nn.functional as F
@@ -117,13 +126,14 @@ def resize_frames(images: np.ndarray, size: int) -> np.ndarray:
     problem = frame_problem(images)
     if problem:
         raise ValueError(f"resize_frames: {problem}")
-    if images.shape[1:3] == (size, size):
+    height, width = frame_shape(size)
+    if images.shape[1:3] == (height, width):
         return np.ascontiguousarray(images)
-    resized = np.empty((len(images), size, size, 3), dtype=np.uint8)
+    resized = np.empty((len(images), height, width, 3), dtype=np.uint8)
     for start in range(0, len(images), RESIZE_CHUNK):
         chunk = torch.from_numpy(np.ascontiguousarray(images[start:start + RESIZE_CHUNK]))
         chunk = chunk.permute(0, 3, 1, 2).float()
-        out = F.interpolate(chunk, size=(size, size), mode="bilinear", antialias=True, align_corners=False)
+        out = F.interpolate(chunk, size=(height, width), mode="bilinear", antialias=True, align_corners=False)
         resized[start:start + RESIZE_CHUNK] = out.round().clamp(0, 255).to(torch.uint8).permute(0, 2, 3, 1).numpy()
     return resized
 
@@ -131,14 +141,16 @@ def resize_frames(images: np.ndarray, size: int) -> np.ndarray:
 # ── Loading and caching ─────────────────────────────────────────────────────────────────────
 
 
-def dataset_identity(root: Path, image_size: int, camera: str) -> str:
+def dataset_identity(root: Path, image_size: ImageSize, camera: str) -> str:
     """A key that changes when the dataset does: its path, its metadata and the requested frames.
 
     ``meta/info.json`` holds the episode and frame counts; the episode parquet files hold each
     episode's length and video offsets. Recording more episodes changes both, so the cache of a
     grown dataset is never reused.
     """
-    digest = hashlib.sha256(f"{Path(root).resolve()}|{image_size}|{camera}|{CACHE_VERSION}".encode())
+    height, width = frame_shape(image_size)
+    size_key = str(height) if height == width else f"{height}x{width}"  # a square's key as before non-square frames
+    digest = hashlib.sha256(f"{Path(root).resolve()}|{size_key}|{camera}|{CACHE_VERSION}".encode())
     digest.update((root / "meta/info.json").read_bytes())
     for path in sorted((root / "meta/episodes").rglob("*.parquet")):
         digest.update(path.relative_to(root).as_posix().encode())
@@ -162,7 +174,7 @@ def check_dataset(dataset, camera: str) -> None:
                 "(SO-100: 5 joints + gripper). Record with the so100 follower, or adapt the tokenizers.")
 
 
-def decode_dataset(root: Path, image_size: int, camera: str, progress: bool) -> tuple[dict, list[str]]:
+def decode_dataset(root: Path, image_size: ImageSize, camera: str, progress: bool) -> tuple[dict, list[str]]:
     """Every episode of one dataset: camera frames resized as they are decoded, plus its columns."""
     from tqdm.auto import tqdm
 
@@ -213,7 +225,7 @@ def load_cache(folder: Path) -> tuple[dict, list[str]]:
 
 
 def load_dataset_frames(
-    root: Path, image_size: int, camera: str, cache_dir: Path | None, progress: bool
+    root: Path, image_size: ImageSize, camera: str, cache_dir: Path | None, progress: bool
 ) -> tuple[dict, list[str]]:
     """One dataset's arrays, from the cache when its identity matches, else decoded (and cached)."""
     root = Path(root)
@@ -232,7 +244,7 @@ def load_dataset_frames(
 
 
 def load_frames(
-    roots: list[Path], image_size: int, camera: str = "front", cache_dir: Path | None = None, progress: bool = True
+    roots: list[Path], image_size: ImageSize, camera: str = "front", cache_dir: Path | None = None, progress: bool = True
 ) -> VLAFrames:
     """Decode (or load from ``cache_dir``) every dataset in ``roots`` and stack them into one :class:`VLAFrames`.
 

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from course_lib.vla.data import resize_frames
+from course_lib.vla.data import ImageSize, resize_frames
 from course_lib.vla.checkpoints import RUN_FILE, recorded_base, resolve_run_folder
 
 ADAPTER_CONFIG = "adapter_config.json"
@@ -34,7 +34,7 @@ class VLAPolicy:
     """Closed-loop control with a VLA: ``reset(n_envs)``, then ``act(observations, tasks)`` every step."""
 
     def __init__(self, model, processor, action_tok, state_tok, chunk_size: int, n_action_steps: int,
-                 max_text_tokens: int, image_size: int, camera: str = "front", head=None, shows_state: bool = True):
+                 max_text_tokens: int, image_size: ImageSize, camera: str = "front", head=None, shows_state: bool = True):
         if not 1 <= n_action_steps <= chunk_size:
             raise ValueError(f"n_action_steps must be between 1 and chunk_size={chunk_size}, got {n_action_steps}.")
         self.model = model.eval()
@@ -63,6 +63,7 @@ class VLAPolicy:
         from course_lib.vla.action_tokenizer import load_tokenizers
         from course_lib.vla.base import load_base, missing_folder_error
         from course_lib.vla.oft import load_head
+        from course_lib.vla.prompt import model_image_shape
 
         if not Path(folder).is_dir():
             raise missing_folder_error(folder)
@@ -86,7 +87,7 @@ class VLAPolicy:
         chunk_size = int(info["chunk_size"])
         return cls(model, processor, action_tok, state_tok, chunk_size=chunk_size,
                    n_action_steps=n_action_steps or chunk_size, max_text_tokens=int(info["max_text_tokens"]),
-                   image_size=int(processor.image_processor.size["height"]), camera=info.get("camera", "front"),
+                   image_size=model_image_shape(processor), camera=info.get("camera", "front"),
                    head=load_head(folder), shows_state=bool(info.get("shows_state", True)))
 
     def reset(self, n_envs: int) -> None:

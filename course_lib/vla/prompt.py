@@ -64,6 +64,12 @@ def _prompt_pieces(processor: LlavaProcessor, instruction: str, max_text_tokens:
     return cache[instruction]
 
 
+def model_image_shape(processor: LlavaProcessor) -> tuple[int, int]:
+    """``(height, width)`` of the images the model takes, as its processor was saved with."""
+    size = processor.image_processor.size
+    return int(size["height"]), int(size["width"])
+
+
 def pixel_values_from_frames(processor: LlavaProcessor, images: np.ndarray) -> torch.Tensor:
     """``(B, H, W, 3)`` uint8 frames at the model's size -> ``(B, 3, H, W)`` float, as SigLIP's processor does."""
     images = np.asarray(images)

@@ -19,7 +19,7 @@ def vlm_readme(course: CourseConfig, sizes, progress: dict) -> str:
     return f"""# The VLM stage of the course's VLA
 
 The vision-language model the course's VLA base starts from (`course_lib.vla.vlm`): the base's architecture
-({sizes.model.vision_tower} tower, {sizes.model.image_size}-pixel images), trained only on questions about random
+({sizes.model.vision_tower} tower, {sizes.model.image_shape[0]}×{sizes.model.image_shape[1]}-pixel images), trained only on questions about random
 simulator renders (`course_lib.vla.renders`: one to three cubes of all five colours, the arm anywhere, light and
 front camera varied), never on an action. Kept here: the checkpoint with the lowest localisation error on 300
 scenes no training shard holds (step {progress['best_step']} of {sizes.vlm_steps}; `vlm_progress.json` has every
@@ -50,7 +50,7 @@ def base_readme(course: CourseConfig, sizes, results: dict) -> str:
     model = sizes.model
     return f"""# The course's pretrained VLA base
 
-A small vision-language-action model: a {model.vision_tower} vision tower ({model.image_size}-pixel images), a
+A small vision-language-action model: a {model.vision_tower} vision tower ({model.image_shape[0]}×{model.image_shape[1]}-pixel images), a
 projector and a Llama-style language model, built from transformers' own classes
 (`FastVlmForConditionalGeneration` with a timm tower; `course_lib.vla.base`). Made in two stages, as real VLAs are:
 

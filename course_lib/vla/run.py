@@ -154,7 +154,7 @@ class Run:
         self.rng = np.random.default_rng(config.seed)
         check_resumable(config)
         self.model_config = self.architecture()
-        self.frames = load_frames(config.dataset_roots, self.model_config.image_size, config.camera,
+        self.frames = load_frames(config.dataset_roots, self.model_config.image_shape, config.camera,
                                   config.frame_cache, progress)
         self.train_idx, val_idx = split_by_episode(self.frames, config.val_fraction, config.seed)
         if not len(val_idx):

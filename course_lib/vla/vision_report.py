@@ -19,7 +19,9 @@ def model_images(processor, images: np.ndarray) -> np.ndarray:
     """Renders resized to the model's input, with the function the datasets and the policy use."""
     from course_lib.vla.data import resize_frames
 
-    return resize_frames(images, processor.image_processor.size["height"])
+    from course_lib.vla.prompt import model_image_shape
+
+    return resize_frames(images, model_image_shape(processor))
 
 
 def where_answers(model, processor, images: np.ndarray, renders, batch_size: int = 64) -> np.ndarray:

@@ -370,6 +370,8 @@ def _main(argv: list[str]) -> int:
     parser.add_argument("--vision-tower", choices=["resnet", "vit"], default="resnet")
     parser.add_argument("--tiny", action="store_true", help="the tiny test architecture")
     parser.add_argument("--resnet-stride", type=int, choices=[32, 16], default=32, help="pixels per image token")
+    parser.add_argument("--image-width", type=cli.at_least(1),
+                        help="ResNet tower: input width in pixels (128 keeps the 96 x 128 camera frame whole: ACT's 3 x 4 grid); default square")
     parser.add_argument("--render-cache", type=Path)
     positive = cli.at_least(1)
     for name, kind in (("steps", positive), ("batch-size", positive), ("lr", float), ("seeing-weight", float),
@@ -380,8 +382,10 @@ def _main(argv: list[str]) -> int:
         parser.add_argument(f"--{name}", type=kind)
     args = vars(parser.parse_args(argv))
     del args["traceback"]
-    tower, tiny, stride = args.pop("vision_tower"), args.pop("tiny"), args.pop("resnet_stride")
+    tower, tiny, stride, width = args.pop("vision_tower"), args.pop("tiny"), args.pop("resnet_stride"), args.pop("image_width")
     model = BaseModelConfig.tiny(tower) if tiny else BaseModelConfig(vision_tower=tower, resnet_stride=stride)
+    if width:
+        model = BaseModelConfig.from_dict({**model.to_dict(), "image_width": width})
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     logging.getLogger("course_lib").setLevel(logging.INFO)
     result = train_vlm(VLMStageConfig(model=model, **{k: v for k, v in args.items() if v is not None}))
