@@ -194,13 +194,17 @@ def test_an_evaluation_keeps_every_episode_it_summarises(tmp_path):
     assert sum(e["success"] for e in episodes) == summary["successes"] == 2
 
 
-def test_the_vlm_readme_tabulates_every_evaluation(course):
-    history = [{"step": step, "where_mm_mean": mm, "where_mm_p90": 2 * mm, "colours_accuracy": 0.1, "average_answer_mm": 99.0,
-                "in_bin_accuracy": 0.9, "open_accuracy": 0.5,
-                "where_mm_by_colour": {c: mm for c in ("red", "blue", "green", "yellow", "purple")}}
-               for step, mm in ((500, 117.6), (1000, 90.8))]
+def test_the_vlm_readme_tabulates_every_evaluation_the_tower_phase_too(course):
+    tower_phase = {"step": 250, "where_mm_mean": float("nan"), "where_mm_p90": float("nan"), "seeing_mm_mean": 61.2,
+                   "where_mm_by_colour": {}, "colours_accuracy": None, "in_bin_accuracy": None, "open_accuracy": None}
+    history = [tower_phase] + [
+        {"step": step, "where_mm_mean": mm, "where_mm_p90": 2 * mm, "colours_accuracy": 0.1, "average_answer_mm": 99.0,
+         "in_bin_accuracy": 0.9, "open_accuracy": 0.5, "seeing_mm_mean": 30.4,
+         "where_mm_by_colour": {c: mm for c in ("red", "blue", "green", "yellow", "purple")}}
+        for step, mm in ((500, 117.6), (1000, 90.8))]
     readme = vlm_readme(course, STUDY_SIZES[course.scale], {"history": history, "best_step": 1000})
-    assert "| 500 | 118 | 235 | 118 | 10 % | 90 % | 50 % |" in readme and "step 1000 of" in readme
+    assert "| 250 | 61 | – | – | – | – | – | – |" in readme  # only the tower learnt: no answers yet
+    assert "| 500 | 30 | 118 | 235 | 118 | 10 % | 90 % | 50 % |" in readme and "step 1000 of" in readme
     assert "python -m course_lib.vla.study --ship-vlm" in readme and "scores 99 mm" in readme
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import math
+
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -128,17 +130,24 @@ def plot_renders(renders, answers_xy: np.ndarray | None = None, n: int = 8):
 
 
 def plot_vlm_curve(history: list[dict]):
-    """The VLM stage's localisation error on unseen scenes over training, against always answering the average."""
+    """The VLM stage's localisation error on unseen scenes over training: the tower's own pointing (its seeing head)
+    and the answers to "where is the <colour> cube?", against always answering the average place."""
     import matplotlib.pyplot as plt
 
     steps = [entry["step"] for entry in history]
     figure, axis = plt.subplots(figsize=(6, 3.2))
-    axis.plot(steps, [entry["where_mm_mean"] for entry in history], marker="o", label="mean error")
-    axis.plot(steps, [entry["where_mm_p90"] for entry in history], marker=".", alpha=0.6, label="90th percentile")
+    seeing = [entry.get("seeing_mm_mean", math.nan) for entry in history]
+    if not all(math.isnan(value) for value in seeing):  # a stage with a seeing head (and a tower phase) has both
+        axis.plot(steps, seeing, marker="s", color="tab:green", label="the tower pointing (seeing head)")
+    answered = [entry for entry in history if not math.isnan(entry.get("where_mm_mean", math.nan))]
+    axis.plot([e["step"] for e in answered], [e["where_mm_mean"] for e in answered], marker="o",
+              label='answer: mean error')
+    axis.plot([e["step"] for e in answered], [e["where_mm_p90"] for e in answered], marker=".", alpha=0.6,
+              label="answer: 90th percentile")
     if "average_answer_mm" in history[-1]:
         axis.axhline(history[-1]["average_answer_mm"], color="grey", linestyle="--", label="always the average place")
     axis.set(xlabel="training step", ylabel="error on unseen scenes (mm)",
-             title='"Where is the <colour> cube?" on scenes it never saw')
+             title="Finding each cube, on scenes it never saw")
     axis.legend(fontsize=8)
     figure.tight_layout()
     return figure

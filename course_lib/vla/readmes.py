@@ -11,29 +11,40 @@ from course_lib.config import CourseConfig
 from course_lib.vla.datasets import HELD_OUT_COLOR, PRETRAIN_COLORS
 
 
+def _vlm_row(h: dict) -> str:
+    """One evaluation of the VLM stage; in the tower's own phase only the seeing head's error exists yet."""
+    seeing = f"{h['seeing_mm_mean']:.0f}" if "seeing_mm_mean" in h else "–"
+    if h.get("colours_accuracy") is None:
+        return f"| {h['step']} | {seeing} | – | – | – | – | – | – |"
+    return (f"| {h['step']} | {seeing} | {h['where_mm_mean']:.0f} | {h['where_mm_p90']:.0f} | "
+            f"{h['where_mm_by_colour']['green']:.0f} | {100 * h['colours_accuracy']:.0f} % | "
+            f"{100 * h['in_bin_accuracy']:.0f} % | {100 * h['open_accuracy']:.0f} % |")
+
+
 def vlm_readme(course: CourseConfig, sizes, progress: dict) -> str:
     """``data/vla_vlm/README.md``: how the VLM stage was trained, how to rebuild it, its curve on unseen scenes."""
-    rows = [f"| {h['step']} | {h['where_mm_mean']:.0f} | {h['where_mm_p90']:.0f} | "
-            f"{h['where_mm_by_colour']['green']:.0f} | {100 * h['colours_accuracy']:.0f} % | "
-            f"{100 * h['in_bin_accuracy']:.0f} % | {100 * h['open_accuracy']:.0f} % |" for h in progress["history"]]
+    rows = [_vlm_row(h) for h in progress["history"]]
     return f"""# The VLM stage of the course's VLA
 
 The vision-language model the course's VLA base starts from (`course_lib.vla.vlm`): the base's architecture
 ({sizes.model.vision_tower} tower, {sizes.model.image_shape[0]}×{sizes.model.image_shape[1]}-pixel images), trained only on questions about random
 simulator renders (`course_lib.vla.renders`: one to three cubes of all five colours, the arm anywhere, light and
-front camera varied), never on an action. Kept here: the checkpoint with the lowest localisation error on 300
-scenes no training shard holds (step {progress['best_step']} of {sizes.vlm_steps}; `vlm_progress.json` has every
-evaluation). Rebuild it (a killed run resumes; seed {course.seed}):
+front camera varied), never on an action. Its first {sizes.vlm_tower_steps} of {sizes.vlm_steps} steps train the
+tower alone to point at each cube and at the gripper (`course_lib.vla.seeing`); then the language model learns to
+answer. Kept here: the checkpoint with the lowest "where" error on 300 scenes no training shard holds
+(step {progress['best_step']} of {sizes.vlm_steps}; `vlm_progress.json` has every evaluation). Rebuild it (a killed
+run resumes; seed {course.seed}):
 
     COURSE_SCALE={course.scale} COURSE_SEED={course.seed} python -m course_lib.vla.study --only vlm
     COURSE_SCALE={course.scale} python -m course_lib.vla.study --ship-vlm
 
-Measured on the unseen scenes at each evaluation (mean and 90th-percentile error of "where is the <colour> cube?",
-green alone, and the share of exactly right answers to the other questions). Always answering the average place
-scores {progress["history"][-1].get("average_answer_mm", float("nan")):.0f} mm: a model below that line is looking.
+Measured on the unseen scenes at each evaluation: the seeing head's mean error over the cubes; the mean and
+90th-percentile error of the answer to "where is the <colour> cube?", green alone; the share of exactly right
+answers to the other questions.
+Always answering the average place scores {progress["history"][-1].get("average_answer_mm", float("nan")):.0f} mm: a model below that line is looking.
 
-| step | where, mean (mm) | where, p90 (mm) | green (mm) | which cubes | in the bin | gripper open |
-|---|---|---|---|---|---|---|
+| step | seeing head (mm) | where, mean (mm) | where, p90 (mm) | green (mm) | which cubes | in the bin | gripper open |
+|---|---|---|---|---|---|---|---|
 {chr(10).join(rows)}
 """
 

@@ -37,6 +37,10 @@ class StudySizes:
     pretrain_episodes: int
     demos: tuple[int, ...]
     vlm_steps: int
+    vlm_tower_steps: int
+    """Of the VLM stage's steps, how many come first with the tower learning to point alone (the seeing loss):
+    at workshop scale 2000 of 3000 gave 58 mm "where" answers on unseen scenes, against 81 mm for 6000 steps
+    trained all together (data/vla_vlm/README.md; data/vla_study/tower_first/ shows why)."""
     pretrain_steps: int
     lora_steps: int
     scratch_steps: int
@@ -56,14 +60,16 @@ class StudySizes:
 
 
 STUDY_SIZES = {
-    "smoke": StudySizes(pretrain_episodes=8, demos=(2,), vlm_steps=4, pretrain_steps=4, lora_steps=4, scratch_steps=4,
+    "smoke": StudySizes(pretrain_episodes=8, demos=(2,), vlm_steps=4, vlm_tower_steps=2, pretrain_steps=4, lora_steps=4, scratch_steps=4,
                         act_steps=4, eval_episodes=2, notebook_episodes=2, model=BaseModelConfig.tiny(), eval_every=2),
     # Measured on a 2-core CPU, one thread per run: pretraining with its questions ≈ 1.5–1.9 steps/s; the
     # shipped base stopped early at step 3000 (best at 2000) after 33 min. LoRA and scratch runs ≈ 2–3.5 steps/s.
-    "workshop": StudySizes(pretrain_episodes=600, demos=(10, 25, 50), vlm_steps=3000, pretrain_steps=3000, lora_steps=1000,
+    "workshop": StudySizes(pretrain_episodes=600, demos=(10, 25, 50), vlm_steps=3000, vlm_tower_steps=2000,
+                           pretrain_steps=3000, lora_steps=1000,
                            scratch_steps=1500, act_steps=1500, eval_episodes=100,
                            notebook_episodes=20),
-    "full": StudySizes(pretrain_episodes=1000, demos=(10, 25, 50), vlm_steps=30_000, pretrain_steps=30_000, lora_steps=3000,
+    "full": StudySizes(pretrain_episodes=1000, demos=(10, 25, 50), vlm_steps=30_000, vlm_tower_steps=20_000,
+                       pretrain_steps=30_000, lora_steps=3000,
                        scratch_steps=5000, act_steps=5000, eval_episodes=100,
                        notebook_episodes=100),
 }
@@ -93,7 +99,8 @@ def vlm_config(course: CourseConfig):
 
     sizes = STUDY_SIZES[course.scale]
     small = course.scale == "smoke"
-    return VLMStageConfig(output_dir=run_dir(course, "vlm"), model=sizes.model, steps=sizes.vlm_steps, threads=1,
+    return VLMStageConfig(output_dir=run_dir(course, "vlm"), model=sizes.model, steps=sizes.vlm_steps,
+                          tower_steps=sizes.vlm_tower_steps, threads=1,
                           seed=course.seed, eval_every=2 if small else 500, eval_scenes=8 if small else 300)
 
 
