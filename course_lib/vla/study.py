@@ -39,8 +39,8 @@ class StudySizes:
     vlm_steps: int
     vlm_tower_steps: int
     """Of the VLM stage's steps, how many come first with the tower learning to point alone (the seeing loss):
-    at workshop scale 2000 of 3000 gave 58 mm "where" answers on unseen scenes, against 81 mm for 6000 steps
-    trained all together (data/vla_vlm/README.md; data/vla_study/tower_first/ shows why)."""
+    at workshop scale 2000 of 3000 gave 58 mm "where" answers on unseen scenes, against 81 mm at best for the
+    earlier stage's 4000 steps trained all together (data/vla_vlm/README.md; data/vla_study/tower_first/ shows why)."""
     pretrain_steps: int
     lora_steps: int
     scratch_steps: int
