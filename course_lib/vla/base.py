@@ -65,6 +65,7 @@ REBUILD_HINT = ("rebuild it with `python -m course_lib.vla.study --only record v
 LAYOUT_VERSION = 2
 """Bumped when a saved base changes meaning: 2 = a choice of vision tower (1: always the SigLIP ViT)."""
 VISION_TOWERS = ("resnet", "vit")
+IMAGE_WIDTH_HELP = "ResNet tower: image width in pixels (128 keeps the 96 x 128 camera frames whole); default square"
 RESNET_STRIDES = (32, 16)
 """A ResNet halves the image five times: one token per 32 x 32 pixels; 16 dilates the last stage instead."""
 

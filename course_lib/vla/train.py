@@ -39,7 +39,7 @@ from dataclasses import replace
 from pathlib import Path
 
 from course_lib import cli
-from course_lib.vla.base import BaseModelConfig
+from course_lib.vla.base import IMAGE_WIDTH_HELP, BaseModelConfig
 from course_lib.vla.lora import LoraSettings
 from course_lib.vla.oft import HEADS
 from course_lib.vla.run import Run
@@ -120,8 +120,7 @@ def parse_args(argv: list[str] | None = None) -> VLATrainConfig:
     parser.add_argument("--cache-dir", type=Path, help="where decoded frames are cached")
     parser.add_argument("--tiny", action="store_true", help="the tiny test architecture (BaseModelConfig.tiny())")
     parser.add_argument("--vision-tower", choices=["resnet", "vit"], default="resnet", help="a fresh model's tower")
-    parser.add_argument("--image-width", type=cli.at_least(1),
-                        help="ResNet tower: input width in pixels (128 keeps the 96 x 128 camera frame whole: ACT's 3 x 4 grid); default square")
+    parser.add_argument("--image-width", type=cli.at_least(1), help=IMAGE_WIDTH_HELP)
     parser.add_argument("--no-augment", action="store_true", help="no random image shifts")
     parser.add_argument("--look-first", action="store_true", default=None,
                         help="--head oft: the model says where the named cube is, the head reads that place")
@@ -140,9 +139,7 @@ def parse_args(argv: list[str] | None = None) -> VLATrainConfig:
     del args["traceback"]  # cli.run handles it
     tower = args.pop("vision_tower")
     model = BaseModelConfig.tiny(tower) if args.pop("tiny") else BaseModelConfig(vision_tower=tower)
-    width = args.pop("image_width")
-    if width:
-        model = BaseModelConfig.from_dict({**model.to_dict(), "image_width": width})
+    model = replace(model, image_width=args.pop("image_width"))
     augment = not args.pop("no_augment")
     lora_options = {name: args.pop(f"lora_{name}") for name in ("r", "targets")}
     lora = replace(LoraSettings(), **{name: value for name, value in lora_options.items() if value is not None})

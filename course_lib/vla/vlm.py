@@ -24,14 +24,14 @@ import logging
 import math
 import statistics
 import time
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 
 import numpy as np
 
 from course_lib import cli
 from course_lib.checks import require_at_least
-from course_lib.vla.base import BaseModelConfig
+from course_lib.vla.base import IMAGE_WIDTH_HELP, BaseModelConfig
 from course_lib.vla.vision_report import (  # noqa: F401  (the stage's measures, importable from here too)
     average_answer_mm, localisation_errors_mm, model_images, vision_report, where_answers)
 
@@ -370,8 +370,7 @@ def _main(argv: list[str]) -> int:
     parser.add_argument("--vision-tower", choices=["resnet", "vit"], default="resnet")
     parser.add_argument("--tiny", action="store_true", help="the tiny test architecture")
     parser.add_argument("--resnet-stride", type=int, choices=[32, 16], default=32, help="pixels per image token")
-    parser.add_argument("--image-width", type=cli.at_least(1),
-                        help="ResNet tower: input width in pixels (128 keeps the 96 x 128 camera frame whole: ACT's 3 x 4 grid); default square")
+    parser.add_argument("--image-width", type=cli.at_least(1), help=IMAGE_WIDTH_HELP)
     parser.add_argument("--render-cache", type=Path)
     positive = cli.at_least(1)
     for name, kind in (("steps", positive), ("batch-size", positive), ("lr", float), ("seeing-weight", float),
@@ -382,10 +381,9 @@ def _main(argv: list[str]) -> int:
         parser.add_argument(f"--{name}", type=kind)
     args = vars(parser.parse_args(argv))
     del args["traceback"]
-    tower, tiny, stride, width = args.pop("vision_tower"), args.pop("tiny"), args.pop("resnet_stride"), args.pop("image_width")
+    tower, tiny, stride = args.pop("vision_tower"), args.pop("tiny"), args.pop("resnet_stride")
     model = BaseModelConfig.tiny(tower) if tiny else BaseModelConfig(vision_tower=tower, resnet_stride=stride)
-    if width:
-        model = BaseModelConfig.from_dict({**model.to_dict(), "image_width": width})
+    model = replace(model, image_width=args.pop("image_width"))
     logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(message)s")
     logging.getLogger("course_lib").setLevel(logging.INFO)
     result = train_vlm(VLMStageConfig(model=model, **{k: v for k, v in args.items() if v is not None}))
