@@ -77,7 +77,11 @@ def evaluate(
 
 
 def film_episode(policy, scene, path: Path, episode_length: int = 300) -> Path:
-    """Run ``scene`` once more and write it to ``path`` as an mp4 (seeded, so it is the episode that was counted)."""
+    """Run ``scene`` once more, alone, and write it to ``path`` as an mp4.
+
+    The same seeded scene as the counted episode; a deterministic policy (ACT) replays it, though a batch of
+    episodes can round differently from one, so a film can now and then end otherwise than its count.
+    """
     import mediapy
 
     from course_lib.rollout import episode_video
