@@ -2,9 +2,10 @@
 
 Every policy is wrapped in one small interface, :class:`ChunkPolicy`, so the server never needs to
 know whether ACT, SmolVLA or the course's VLA sits behind it; and every trained model, the course's VLA
-included (as LeRobot's policy type ``course_vla``), is loaded by one wrapper, :class:`LeRobotChunkPolicy`. A policy also says which observation
-it needs (:attr:`ChunkPolicy.features`): the server checks every request against it, so a camera at
-the wrong resolution is refused with a sentence that says so, not answered with nonsense actions.
+included (as LeRobot's policy type ``course_vla``), is loaded by one wrapper, :class:`LeRobotChunkPolicy`.
+A policy also says which observation it needs (:attr:`ChunkPolicy.features`): the server checks every
+request against it, so a camera at the wrong resolution is refused with a sentence that says so, not
+answered with nonsense actions.
 
 Models are imported inside the loaders only: the server's ``--help`` and the dummy policy start
 instantly, and a robot-side program that imports :func:`feature_differences` needs no torch.
@@ -220,5 +221,5 @@ def _value_problem(name: str, array: np.ndarray) -> str | None:
 def __getattr__(name: str):
     if name == "VLAChunkPolicy":  # ImportError: `from ... import` would replace an AttributeError's words
         raise ImportError("course_lib.deploy.policies.VLAChunkPolicy was removed: the VLA is served as LeRobot's "
-                             "course_vla policy; use load_chunk_policy('vla', <run or model folder>)")
+                          "course_vla policy; use load_chunk_policy('vla', <run or model folder>)")
     raise AttributeError(f"module 'course_lib.deploy.policies' has no attribute {name!r}")
