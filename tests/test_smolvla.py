@@ -245,7 +245,7 @@ def test_the_study_runs_are_lora_full_and_scratch_with_their_lerobot_commands(mo
 
 
 def test_the_comparison_tables_show_each_result_with_its_interval_or_not_run():
-    from course_lib.smolvla.study import comparison_table, grounding_table
+    from course_lib.smolvla.tables import comparison_table, grounding_table
 
     one = {"successes": 3, "n": 100, "ci_low": 0.01, "ci_high": 0.085, "wrong_cube": 2}
     saved = {"smolvla": {"smolvla_lora_n25": one, "grounding_smolvla_lora_n25_other": one}, "vla": {"act_n10": one}}
@@ -268,7 +268,7 @@ def test_results_saved_side_by_side_by_two_evaluations_all_stay(tmp_path):
 
 
 def test_the_failure_table_counts_each_mode_of_each_condition():
-    from course_lib.smolvla.study import failure_table
+    from course_lib.smolvla.tables import failure_table
 
     failures = {"wrong_cube": 1, "never_reached": 70, "closed_too_early": 28, "edge_grasp": 0, "dropped": 1,
                 "timeout": 0, "safety_stop": 0}

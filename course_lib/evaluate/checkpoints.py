@@ -53,7 +53,7 @@ def load_policy(checkpoint: Path, device: str = "cpu", n_action_steps: int | Non
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies import get_policy_class, make_pre_post_processors
 
-    from course_lib.smolvla.backbone import resolve_backbone_paths
+    from course_lib.smolvla.backbone import full_precision_on_cpu, resolve_backbone_paths
 
     model_dir = resolve_checkpoint(checkpoint)
     policy_config = PreTrainedConfig.from_pretrained(model_dir)
@@ -68,6 +68,7 @@ def load_policy(checkpoint: Path, device: str = "cpu", n_action_steps: int | Non
         policy = load_merged_adapter(model_dir, policy_config, base_dir)
     else:
         policy = get_policy_class(policy_config.type).from_pretrained(model_dir, config=policy_config)
+    policy = full_precision_on_cpu(policy)  # a SmolVLA on a pretrained VLM comes in bfloat16
     policy.eval()
     preprocessor, postprocessor = make_pre_post_processors(
         policy_config, pretrained_path=model_dir,

@@ -156,6 +156,22 @@ def resolve_backbone_paths(policy_config) -> dict:
     return {"tokenizer_processor": {"tokenizer_name": policy_config.vlm_model_name}}
 
 
+def full_precision_on_cpu(policy):
+    """A SmolVLA whose VLM was loaded pretrained (``load_vlm_weights=True``), cast to float32 when it runs on a CPU.
+
+    LeRobot loads a pretrained SmolVLM in bfloat16, and the action expert follows its dtype: right for a GPU.
+    On a CPU the course casts the whole policy to float32 instead: bfloat16 keeps 8 bits of mantissa, so an
+    AdamW update smaller than about 1/256 of a weight is rounded away, and most CPUs have no bfloat16 units.
+    Any other policy is returned as it is.
+    """
+    import torch
+
+    config = getattr(policy, "config", None)
+    if getattr(config, "type", None) == "smolvla" and str(config.device).startswith("cpu"):
+        policy.to(torch.float32)
+    return policy
+
+
 def load_backbone_config(folder: str | Path = SHIPPED_BACKBONE) -> BackboneConfig:
     """The sizes a backbone folder was built with (its ``course_backbone.json``)."""
     return BackboneConfig(**json.loads((check_backbone(folder) / COURSE_FILE).read_text()))

@@ -26,14 +26,20 @@ from course_lib.config import DATA_DIR, CourseConfig, load_config
 from course_lib.record import ensure_recorded
 from course_lib.scenes import grounding_scenes, held_out_scenes, pretraining_scenes
 from course_lib.smolvla.backbone import BACKBONE_PLACEHOLDER, SHIPPED_BACKBONE
+from course_lib.smolvla.tables import comparison_table, failure_table, format_cell, grounding_table
 from course_lib.vla.datasets import finetuning_config, pretraining_config
 from course_lib.vla.study import STUDY_SIZES as VLA_STUDY_SIZES, load_results, outcome_summary, run_dir
 from course_lib.vla.study import results_path as vla_results_path
 
-SHIPPED_BASE = DATA_DIR / "smolvla_base"
-"""The SmolVLA base the course ships (pretrained at workshop scale by this module; see its README.md)."""
 SHIPPED_VLA_RESULTS = DATA_DIR / "vla_base" / "results.json"
 """The OpenVLA-recipe study's measured results, shipped with its base (used when the workspace has none)."""
+SHIPPED_BASE = DATA_DIR / "smolvla_base"
+"""The SmolVLA base the course ships (pretrained at workshop scale by this module; see its README.md)."""
+FREEZE_VISION = False
+"""Whether SmolVLA's pretraining keeps the VLM stage's vision encoder as it is (LeRobot's default, right for
+SmolVLM2) or trains it on with the actions: measured both ways (``--other-vision``), see data/smolvla_base."""
+PRETRAIN_OTHER_VISION = "smolvla_pretrain_frozen_vision" if not FREEZE_VISION else "smolvla_pretrain_trained_vision"
+OTHER_VISION_CONDITION = PRETRAIN_OTHER_VISION.replace("pretrain", "base") + "_pretraining_tasks"
 REGIMES = ("lora", "full", "scratch")
 STEPS = ("record", "pretrain", "finetune", "evaluate")
 LORA = {"r": 16, "lora_alpha": 16}
@@ -64,18 +70,31 @@ STUDY_SIZES = {
 
 
 def train_config(course: CourseConfig, dataset_root: Path, name: str, steps: int, lr: float,
-                 pretrained_path: Path | None = None, peft: dict[str, Any] | None = None):
+                 pretrained_path: Path | None = None, peft: dict[str, Any] | None = None,
+                 policy_options: dict[str, Any] | None = None):
     """The ``course_lib.train`` config of one SmolVLA run: front camera + joints, as ACT in step 7."""
     from course_lib.train import CAMERA_FEATURES, preset
 
     return preset(course.scale, "smolvla", dataset_root, run_dir(course, name), features=CAMERA_FEATURES,
-                  steps=steps, lr=lr, threads=1, seed=course.seed, pretrained_path=pretrained_path, peft=peft)
+                  steps=steps, lr=lr, threads=1, seed=course.seed, pretrained_path=pretrained_path, peft=peft,
+                  policy_options=policy_options or {})
 
 
-def pretrain_config(course: CourseConfig):
+def backbone_options(freeze_vision: bool = FREEZE_VISION, backbone: Path = SHIPPED_BACKBONE) -> dict[str, Any]:
+    """SmolVLA's VLM settings: the backbone's learnt weights when it holds them (:mod:`course_lib.smolvla.vlm`),
+    with the vision encoder frozen or not; none when it holds only a config (random weights, all trained)."""
+    if not (backbone / "model.safetensors").is_file():
+        return {}
+    return {"vlm_model_name": str(backbone), "load_vlm_weights": True, "freeze_vision_encoder": freeze_vision}
+
+
+def pretrain_config(course: CourseConfig, freeze_vision: bool = FREEZE_VISION):
+    """SmolVLA pretrained on the backbone; ``freeze_vision`` other than the course's choice is the comparison run."""
     sizes = STUDY_SIZES[course.scale]
     root = pretraining_config(course, VLA_STUDY_SIZES[course.scale].pretrain_episodes).root
-    return train_config(course, root, "smolvla_pretrain", sizes.pretrain_steps, sizes.pretrain_lr)
+    name = "smolvla_pretrain" if freeze_vision == FREEZE_VISION else PRETRAIN_OTHER_VISION
+    return train_config(course, root, name, sizes.pretrain_steps, sizes.pretrain_lr,
+                        policy_options=backbone_options(freeze_vision))
 
 
 def base_model_dir(course: CourseConfig) -> Path:
@@ -224,6 +243,8 @@ def conditions(course: CourseConfig) -> dict[str, tuple[Path, list]]:
     demos = VLA_STUDY_SIZES[course.scale].demos
     table = {"smolvla_base_held_out": (run_dir(course, "smolvla_pretrain"), held_out_scenes(n)),
              "smolvla_base_pretraining_tasks": (run_dir(course, "smolvla_pretrain"), pretraining_scenes(n))}
+    if run_dir(course, PRETRAIN_OTHER_VISION).is_dir():  # the vision comparison, once pretrained (--other-vision)
+        table[OTHER_VISION_CONDITION] = (run_dir(course, PRETRAIN_OTHER_VISION), pretraining_scenes(n))
     for n_demos in demos:
         for regime in REGIMES:
             table[f"smolvla_{regime}_n{n_demos}"] = (run_dir(course, f"smolvla_{regime}_n{n_demos}"), held_out_scenes(n))
@@ -238,9 +259,14 @@ def results_path(course: CourseConfig) -> Path:
     return course.workspace / "results" / f"smolvla_study_{course.scale}.json"
 
 
+def episodes_dir(course: CourseConfig) -> Path:
+    """Every evaluated episode's outcome, one file per condition: what paired tests are computed from."""
+    return course.workspace / "results" / f"smolvla_study_{course.scale}_episodes"
+
+
 def evaluate_all(course: CourseConfig, names: list[str] | None = None, progress: bool = True) -> dict:
     """Evaluate the named conditions (default: all) that are not in the saved results yet."""
-    from course_lib.rollout import LeRobotBatchPolicy, run_episodes
+    from course_lib.rollout import LeRobotBatchPolicy, run_episodes, save_outcomes
 
     path, table = results_path(course), conditions(course)
     unknown = sorted(set(names or ()) - set(table))
@@ -251,6 +277,7 @@ def evaluate_all(course: CourseConfig, names: list[str] | None = None, progress:
             continue
         start = time.perf_counter()
         outcomes = run_episodes(LeRobotBatchPolicy(folder), scenes, progress=progress)
+        save_outcomes(outcomes, episodes_dir(course) / f"{name}.json")
         summary = save_result(path, name, outcome_summary(outcomes, time.perf_counter() - start))
         print(name, summary, flush=True)
     return load_results(path)
@@ -269,64 +296,12 @@ def save_result(path: Path, name: str, summary: dict) -> dict:
     return summary
 
 
-TABLE_ROWS = (  # (label, results file, condition prefix)
-    ("SmolVLA base + LoRA", "smolvla", "smolvla_lora"),
-    ("SmolVLA base + full fine-tune", "smolvla", "smolvla_full"),
-    ("SmolVLA from scratch", "smolvla", "smolvla_scratch"),
-    ("OpenVLA recipe: base + LoRA", "vla", "lora"),
-    ("OpenVLA recipe: from scratch", "vla", "scratch"),
-    ("ACT (camera + joints)", "vla", "act"),
-)
-
-
 def saved_results(course: CourseConfig) -> dict[str, dict]:
     """This study's results and the VLA study's, as :func:`comparison_table` and :func:`grounding_table` take them."""
     vla = load_results(vla_results_path(course))
     if not vla and course.scale == "workshop":  # the shipped results were measured at workshop scale
         vla = load_results(SHIPPED_VLA_RESULTS)
     return {"smolvla": load_results(results_path(course)), "vla": vla}
-
-
-def comparison_table(saved: dict[str, dict], demos: tuple[int, ...]) -> str:
-    """Markdown: every model on the held-out task, N demonstrations per column, with 95 % intervals."""
-    lines = ["| model | " + " | ".join(f"N = {n}" for n in demos) + " |", "|---" * (len(demos) + 1) + "|"]
-    for label, source, prefix in TABLE_ROWS:
-        cells = [format_cell(saved[source].get(f"{prefix}_n{n}")) for n in demos]
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def grounding_table(saved: dict[str, dict], demos: tuple[int, ...]) -> str:
-    """Markdown: success per instruction on the two-cube scene, for SmolVLA, the OpenVLA recipe and ACT."""
-    largest = max(demos)
-    rows = (("SmolVLA base + LoRA", "smolvla", f"grounding_smolvla_lora_n{largest}"),
-            ("OpenVLA recipe: base + LoRA", "vla", f"grounding_lora_n{largest}"),
-            ("ACT (language-blind)", "vla", f"grounding_act_n{largest}"))
-    lines = [f"| model (N = {largest}) | instruction names green | instruction names the other cube |", "|---|---|---|"]
-    for label, source, prefix in rows:
-        cells = [format_cell(saved[source].get(f"{prefix}_{named}")) for named in ("held_out", "other")]
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
-    return "\n".join(lines)
-
-
-def failure_table(results: dict[str, dict]) -> str:
-    """Markdown: how the failed episodes of each evaluated condition failed, one column per failure mode."""
-    from course_lib.evaluate.failures import FAILURE_MODES
-
-    modes = [mode for mode in FAILURE_MODES if mode != "safety_stop"]  # rollouts have no safety layer
-    lines = ["| condition | successes | " + " | ".join(modes) + " |", "|---" * (len(modes) + 2) + "|"]
-    for name, result in results.items():
-        if "failures" in result:
-            counts = [str(result["failures"].get(mode, 0)) for mode in modes]
-            lines.append(f"| {name} | {result['successes']}/{result['n']} | " + " | ".join(counts) + " |")
-    return "\n".join(lines)
-
-
-def format_cell(result: dict | None) -> str:
-    if result is None:
-        return "not run"
-    cell = f"{result['successes']}/{result['n']} ({result['ci_low']:.0%}–{result['ci_high']:.0%})"
-    return cell + (f", {result['wrong_cube']} wrong cube" if result.get("wrong_cube") else "")
 
 
 def run_study(course: CourseConfig, steps: tuple[str, ...] = STEPS, progress: bool = True) -> dict:
@@ -361,10 +336,16 @@ def _main(argv: list[str]) -> int:
                         help="fine-tune only these runs, e.g. lora_n25 full_n25 (with --only finetune)")
     parser.add_argument("--conditions", nargs="+", help="evaluate only these result names")
     parser.add_argument("--ship", action="store_true", help=f"copy the pretrained base to {SHIPPED_BASE}")
+    parser.add_argument("--other-vision", action="store_true",
+                        help=f"pretrain {PRETRAIN_OTHER_VISION} instead (the vision encoder "
+                             f"{'trained' if FREEZE_VISION else 'frozen'}), to compare (with --only pretrain)")
     args = parser.parse_args(argv)
     course = load_config()
     if args.ship:
         print(f"shipped={ship_base(course)}")
+        return 0
+    if args.other_vision:
+        train_run(pretrain_config(course, freeze_vision=not FREEZE_VISION))
         return 0
     if args.runs:
         for regime, demos in map(parse_run, args.runs):

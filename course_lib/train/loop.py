@@ -203,7 +203,9 @@ class Run:
         from lerobot.optim.factory import make_optimizer_and_scheduler
         from lerobot.policies import make_policy, make_pre_post_processors
 
-        self.policy = make_policy(self.policy_config, ds_meta=full.meta)
+        from course_lib.smolvla.backbone import full_precision_on_cpu
+
+        self.policy = full_precision_on_cpu(make_policy(self.policy_config, ds_meta=full.meta))
         if self.config.peft is not None:  # as lerobot-train does with --peft.*
             self.policy = wrap_with_peft(self.policy, self.lerobot_config.peft)
         self.preprocessor, self.postprocessor = make_pre_post_processors(
