@@ -13,7 +13,8 @@ setup:
 # Execute every notebook top to bottom at workshop scale (override with COURSE_SCALE=full, or
 # run a few with NOTEBOOKS="notebooks/00_setup.ipynb"). The runner prints each cell as it starts and
 # ends, with times, and a time table at the end; executed copies (and timings.json) land in
-# build/notebooks, the committed notebooks stay clean.
+# build/notebooks, HTML pages to read without Jupyter in build/notebooks/html (open index.html;
+# --no-html skips them), the committed notebooks stay clean.
 NOTEBOOKS ?= notebooks/*.ipynb
 course: setup
 	COURSE_SCALE=$${COURSE_SCALE:-workshop} $(PYTHON) -m course_lib.run_course --output-dir build/notebooks $(NOTEBOOKS)

@@ -8,6 +8,8 @@ README and each notebook's **Time** line are filled in from).
 
 The committed notebooks are only read; executed copies (outputs included, errors too) go to the
 output folder. The exit status is 1 when a cell fails, and the failing notebook and cell are named.
+The executed copies are also written as HTML pages with an index (``<output dir>/html/index.html``,
+see ``course_lib.course_html``) for a learner without Jupyter; ``--no-html`` skips them.
 
     python -m course_lib.run_course notebooks/*.ipynb                 # what make course runs
     python -m course_lib.run_course notebooks/03_inspect.ipynb --output-dir build/notebooks
@@ -28,6 +30,8 @@ import nbformat
 from nbclient import NotebookClient
 from nbclient.exceptions import CellExecutionError, CellTimeoutError, DeadKernelError
 from traitlets.config import Config
+
+from course_lib import course_html
 
 HEARTBEAT_S = 300.0
 SHOWN_SOURCE_CHARACTERS = 70
@@ -168,6 +172,21 @@ def time_table(runs: list[NotebookRun]) -> str:
                      for row in rows)
 
 
+def write_html(runs: list[NotebookRun], notebooks: list[Path], output_dir: Path) -> bool:
+    """The HTML pages and their index, with the time table's numbers; False (and why, on stderr) if they
+    could not be written: they come after a run of an hour whose executed copies and timings are saved
+    already, so a broken page is reported, not raised over the time table."""
+    summaries = [course_html.NotebookSummary(run.name, path, clock(run.seconds), run.failed_cell, run.error)
+                 for run, path in zip(runs, notebooks)]
+    try:
+        index = course_html.write_course_html(output_dir, summaries, clock(sum(run.seconds for run in runs)))
+    except Exception as error:  # any exporter failure: the run's results are kept either way
+        print(f"\nCould not write the HTML pages: {type(error).__name__}: {error}", file=sys.stderr)
+        return False
+    print(f"\nHTML pages (readable without Jupyter): {index}", flush=True)
+    return True
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description="Execute notebooks with per-cell progress and a time table.")
     parser.add_argument("notebooks", nargs="+", type=Path, help="notebooks to run, in this order")
@@ -176,6 +195,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--timeout", type=int, help="seconds one cell may run (default: no limit)")
     parser.add_argument("--heartbeat", type=float, default=HEARTBEAT_S,
                         help=f"seconds between 'still running' lines of a long cell (default: {HEARTBEAT_S:g})")
+    parser.add_argument("--no-html", dest="html", action="store_false",
+                        help="skip the HTML pages and their index (default: write them to <output dir>/html)")
     args = parser.parse_args(argv)
     missing = [str(path) for path in args.notebooks if not path.is_file()]
     if missing:
@@ -184,12 +205,13 @@ def main(argv: list[str] | None = None) -> int:
     runs = [run_notebook(path, args.output_dir, start, args.timeout, args.heartbeat) for path in args.notebooks]
     (args.output_dir / "timings.json").write_text(json.dumps([asdict(run) for run in runs], indent=1))
     print("\n" + time_table(runs), flush=True)
+    html_written = write_html(runs, args.notebooks, args.output_dir) if args.html else True
     failed = [f"{run.name} cell {run.failed_cell} ({run.error})" for run in runs if run.error]
     if failed:
         print("\nFailed: " + "; ".join(failed) + f". The executed copies in {args.output_dir} show the tracebacks.",
               file=sys.stderr)
         return 1
-    return 0
+    return 0 if html_written else 1
 
 
 if __name__ == "__main__":
