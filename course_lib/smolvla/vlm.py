@@ -107,6 +107,7 @@ def vision_report(model, tokenizer, config: BackboneConfig, renders, seeing_head
     questions about a colour not on the table (absent, or in the bin) answered ``" none"``.
     """
     from course_lib.vla.seeing import TARGETS, normalised_targets, to_metres
+    from course_lib.vla.vision_report import average_answer_mm
 
     model.eval()
     pixels = pixel_values(renders.images, config.image_size)
@@ -133,8 +134,9 @@ def vision_report(model, tokenizer, config: BackboneConfig, renders, seeing_head
         none_right += int((unanswered & ~on_table).sum())
         not_on_table += int((~on_table).sum())
     everything = np.concatenate(errors)
-    report.update(where_mm_mean=_mean(everything), where_missed=missed / max(1, len(everything)),
-                  none_right=none_right / max(1, not_on_table))
+    report.update(where_mm_mean=_mean(everything), where_mm_p90=float(np.percentile(everything, 90)),
+                  where_missed=missed / max(1, len(everything)), none_right=none_right / max(1, not_on_table),
+                  average_answer_mm=average_answer_mm(renders))
     return report
 
 

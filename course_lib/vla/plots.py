@@ -142,8 +142,9 @@ def plot_vlm_curve(history: list[dict]):
     answered = [entry for entry in history if not math.isnan(entry.get("where_mm_mean", math.nan))]
     axis.plot([e["step"] for e in answered], [e["where_mm_mean"] for e in answered], marker="o",
               label='answer: mean error')
-    axis.plot([e["step"] for e in answered], [e["where_mm_p90"] for e in answered], marker=".", alpha=0.6,
-              label="answer: 90th percentile")
+    if all("where_mm_p90" in e for e in answered):
+        axis.plot([e["step"] for e in answered], [e["where_mm_p90"] for e in answered], marker=".", alpha=0.6,
+                  label="answer: 90th percentile")
     if "average_answer_mm" in history[-1]:
         axis.axhline(history[-1]["average_answer_mm"], color="grey", linestyle="--", label="always the average place")
     axis.set(xlabel="training step", ylabel="error on unseen scenes (mm)",
