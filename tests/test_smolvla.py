@@ -244,6 +244,23 @@ def test_the_study_runs_are_lora_full_and_scratch_with_their_lerobot_commands(mo
         study.finetune_config(course, 2, "qlora")
 
 
+def test_the_study_pretrains_on_the_vlm_stage_weights_and_compares_a_frozen_vision_encoder(monkeypatch, tmp_path):
+    from course_lib.config import load_config
+    from course_lib.smolvla import study
+
+    monkeypatch.setenv("COURSE_WORKSPACE", str(tmp_path))
+    course = load_config()
+    assert study.backbone_options(backbone=build_backbone(tmp_path / "config_only")) == {}  # random weights
+    options = study.backbone_options()  # the shipped backbone holds the VLM stage's weights
+    assert options["load_vlm_weights"] is True and options["freeze_vision_encoder"] is study.FREEZE_VISION
+    chosen, other = study.pretrain_config(course), study.pretrain_config(course, freeze_vision=not study.FREEZE_VISION)
+    assert chosen.policy_options["freeze_vision_encoder"] != other.policy_options["freeze_vision_encoder"]
+    assert chosen.output_dir != other.output_dir and "--policy.load_vlm_weights=true" in study.lerobot_train_command(chosen)
+    assert study.OTHER_VISION_CONDITION not in study.conditions(course)  # listed once that run exists
+    other.output_dir.mkdir(parents=True)
+    assert study.conditions(course)[study.OTHER_VISION_CONDITION][0] == other.output_dir
+
+
 def test_the_comparison_tables_show_each_result_with_its_interval_or_not_run():
     from course_lib.smolvla.tables import comparison_table, grounding_table
 
