@@ -44,7 +44,7 @@ from course_lib.evaluate.offline import OfflineError, offline_error, plot_offlin
 from course_lib.evaluate.outcomes import Trial, TrialLog, outcome_widget
 from course_lib.evaluate.paired import PairedComparison, mcnemar_exact, paired_comparison
 from course_lib.evaluate.plots import plot_failure_modes, plot_first_close, plot_success_rates
-from course_lib.evaluate.stats import EvalResult, wilson_interval
+from course_lib.evaluate.stats import EvalResult, rate_text, wilson_interval
 from course_lib.evaluate.success_rate import check_episode_counts, episode_frames, evaluate, film_episode
 from course_lib.scenes import DEFAULT_START_SEED
 
@@ -56,7 +56,7 @@ __all__ = [
     "mcnemar_exact", "measure_latency", "offline_error", "outcome_widget", "paired_comparison",
     "plot_failure_modes", "plot_first_close", "plot_latency", "plot_offline_vs_success",
     "plot_success_rates",
-    "resolve_checkpoint", "sim_observations", "wilson_interval",
+    "resolve_checkpoint", "sim_observations", "rate_text", "wilson_interval",
 ]
 
 

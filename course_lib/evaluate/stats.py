@@ -42,3 +42,14 @@ class EvalResult:
         low, high = self.interval
         return (f"{sum(self.successes)}/{len(self.successes)} successes = {self.success_rate:.0%} "
                 f"(95 % CI {low:.0%}–{high:.0%}), {self.wall_s:.0f} s")
+
+
+SMOKE_NOTE = " (smoke scale: checks that the code runs; the number means nothing)"
+
+
+def rate_text(summary: dict, scale: str | None = None) -> str:
+    """``3/100 (1%–8%), 2 wrong cube``: a summary of episodes (successes, n, ci_low, ci_high, wrong_cube) as the
+    course's tables print it; at smoke scale it says so, since a handful of episodes of an untrained model is noise."""
+    text = f"{summary['successes']}/{summary['n']} ({summary['ci_low']:.0%}–{summary['ci_high']:.0%})"
+    text += f", {summary['wrong_cube']} wrong cube" if summary.get("wrong_cube") else ""
+    return text + (SMOKE_NOTE if scale == "smoke" else "")

@@ -53,7 +53,6 @@ def failure_table(results: dict[str, dict]) -> str:
 
 
 def format_cell(result: dict | None) -> str:
-    if result is None:
-        return "not run"
-    cell = f"{result['successes']}/{result['n']} ({result['ci_low']:.0%}–{result['ci_high']:.0%})"
-    return cell + (f", {result['wrong_cube']} wrong cube" if result.get("wrong_cube") else "")
+    from course_lib.evaluate.stats import rate_text
+
+    return "not run" if result is None else rate_text(result)
