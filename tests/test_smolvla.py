@@ -272,6 +272,19 @@ def test_the_comparison_tables_show_each_result_with_its_interval_or_not_run():
     assert "| SmolVLA base + LoRA | not run | 3/100 (1%–8%), 2 wrong cube |" in grounding_table(saved, (10, 25))
 
 
+def test_the_tables_put_step_12s_latest_rows_beside_smolvla_at_workshop_scale(monkeypatch, tmp_path):
+    from course_lib.config import load_config
+    from course_lib.smolvla import study
+    from course_lib.smolvla.tables import comparison_table
+
+    monkeypatch.setenv("COURSE_WORKSPACE", str(tmp_path))
+    monkeypatch.setenv("COURSE_SCALE", "workshop")
+    table = comparison_table(study.saved_results(load_config()), (25,))
+    assert "| ACT (camera + joints) | 34/100 (25%–44%), 1 wrong cube |" in table  # data/vla_study's episodes
+    assert "| OpenVLA recipe, OFT head: base + LoRA | 6/100 (3%–12%), 1 wrong cube |" in table
+    assert "| SmolVLA base + LoRA | not run |" in table  # nothing measured in this workspace yet
+
+
 def test_results_saved_side_by_side_by_two_evaluations_all_stay(tmp_path):
     from concurrent.futures import ThreadPoolExecutor
 

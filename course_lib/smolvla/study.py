@@ -296,11 +296,24 @@ def save_result(path: Path, name: str, summary: dict) -> dict:
     return summary
 
 
+STEP12_RESULTS = {  # file in data/vla_study → {its condition name: the name the tables read}
+    "results_towerfirst_workshop.json": {"oft_n25": "oft_lora_n25"},
+    "results_oft_workshop.json": {"oft_scratch_n25": "oft_scratch_n25"},
+    "results_workshop.json": {"act_n10": "act_n10", "act_n25": "act_n25"},
+}
+"""Step 12's latest rows, measured on the same held-out scenes (seeds 10000-10099) and shipped with their episodes
+in ``data/vla_study``: the OpenVLA recipe with the OFT head on the tower-first base, and ACT on today's expert."""
+
+
 def saved_results(course: CourseConfig) -> dict[str, dict]:
     """This study's results and the VLA study's, as :func:`comparison_table` and :func:`grounding_table` take them."""
-    vla = load_results(vla_results_path(course))
-    if not vla and course.scale == "workshop":  # the shipped results were measured at workshop scale
-        vla = load_results(SHIPPED_VLA_RESULTS)
+    vla = {}
+    if course.scale == "workshop":  # the shipped results were measured at workshop scale
+        vla.update(load_results(SHIPPED_VLA_RESULTS))
+        for file, names in STEP12_RESULTS.items():
+            measured = load_results(DATA_DIR / "vla_study" / file)
+            vla.update({ours: measured[theirs] for theirs, ours in names.items() if theirs in measured})
+    vla.update(load_results(vla_results_path(course)))  # this workspace's own runs win
     return {"smolvla": load_results(results_path(course)), "vla": vla}
 
 

@@ -11,8 +11,8 @@ TABLE_ROWS = (  # (label, results file, condition prefix)
     ("SmolVLA base + LoRA", "smolvla", "smolvla_lora"),
     ("SmolVLA base + full fine-tune", "smolvla", "smolvla_full"),
     ("SmolVLA from scratch", "smolvla", "smolvla_scratch"),
-    ("OpenVLA recipe: base + LoRA", "vla", "lora"),
-    ("OpenVLA recipe: from scratch", "vla", "scratch"),
+    ("OpenVLA recipe, OFT head: base + LoRA", "vla", "oft_lora"),
+    ("OpenVLA recipe, OFT head: from scratch", "vla", "oft_scratch"),
     ("ACT (camera + joints)", "vla", "act"),
 )
 
