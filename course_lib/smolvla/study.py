@@ -26,18 +26,17 @@ from course_lib.config import DATA_DIR, CourseConfig, load_config
 from course_lib.record import ensure_recorded
 from course_lib.scenes import grounding_scenes, held_out_scenes, pretraining_scenes
 from course_lib.smolvla.backbone import BACKBONE_PLACEHOLDER, SHIPPED_BACKBONE
-from course_lib.smolvla.tables import comparison_table, failure_table, format_cell, grounding_table
+from course_lib.smolvla.tables import base_readme, comparison_table, failure_table, grounding_table
 from course_lib.vla.datasets import finetuning_config, pretraining_config
 from course_lib.vla.study import STUDY_SIZES as VLA_STUDY_SIZES, load_results, outcome_summary, run_dir
 from course_lib.vla.study import results_path as vla_results_path
 
-SHIPPED_VLA_RESULTS = DATA_DIR / "vla_base" / "results.json"
-"""The OpenVLA-recipe study's measured results, shipped with its base (used when the workspace has none)."""
+SHIPPED_VLA_RESULTS = DATA_DIR / "vla_base" / "results.json"  # the OpenVLA-recipe study's first results
 SHIPPED_BASE = DATA_DIR / "smolvla_base"
 """The SmolVLA base the course ships (pretrained at workshop scale by this module; see its README.md)."""
 FREEZE_VISION = False
-"""Whether SmolVLA's pretraining keeps the VLM stage's vision encoder as it is (LeRobot's default, right for
-SmolVLM2) or trains it on with the actions: measured both ways (``--other-vision``), see data/smolvla_base."""
+"""Keep the VLM stage's vision encoder as it is in pretraining (LeRobot's default, right for SmolVLM2), or train it
+on with the actions: measured both ways (``--other-vision``), see data/smolvla_base."""
 PRETRAIN_OTHER_VISION = "smolvla_pretrain_frozen_vision" if not FREEZE_VISION else "smolvla_pretrain_trained_vision"
 OTHER_VISION_CONDITION = PRETRAIN_OTHER_VISION.replace("pretrain", "base") + "_pretraining_tasks"
 REGIMES = ("lora", "full", "scratch")
@@ -146,47 +145,12 @@ def ship_base(course: CourseConfig) -> Path:
     replace_in_json_files(SHIPPED_BASE, str(SHIPPED_BACKBONE), BACKBONE_PLACEHOLDER)
     results = load_results(results_path(course))
     (SHIPPED_BASE / "results.json").write_text(json.dumps(results, indent=2))
-    (SHIPPED_BASE / "README.md").write_text(base_readme(course, saved_results(course)))
+    if episodes_dir(course).is_dir():
+        shutil.copytree(episodes_dir(course), SHIPPED_BASE / "episodes")
+    readme = base_readme(course, saved_results(course), STUDY_SIZES[course.scale], VLA_STUDY_SIZES[course.scale],
+                         pretrain_config(course))
+    (SHIPPED_BASE / "README.md").write_text(readme)
     return SHIPPED_BASE
-
-
-def base_readme(course: CourseConfig, saved: dict[str, dict]) -> str:
-    """How the shipped base was made, how to rebuild it, and what the study measured with it."""
-    sizes, vla_sizes = STUDY_SIZES[course.scale], VLA_STUDY_SIZES[course.scale]
-    run = pretrain_config(course)
-    return f"""# The course's pretrained SmolVLA base
-
-LeRobot's SmolVLA (`lerobot.policies.smolvla`, unmodified) on the course's tiny SmolVLM backbone
-(`data/smolvlm_tiny`), pretrained by `course_lib.smolvla.study` on the VLA study's
-{vla_sizes.pretrain_episodes} simulated demonstrations of every task except the held-out green cube:
-{sizes.pretrain_steps} steps at batch {run.batch_size}, lr {run.lr:g}, seed {course.seed}, front camera + joints.
-This folder is a LeRobot checkpoint (`pretrained_model`) whose backbone path is a placeholder
-(`{BACKBONE_PLACEHOLDER}`); `course_lib.smolvla.study.install_base` copies it into the workspace with
-the real path, after which `lerobot-train --policy.path=...` and `lerobot-eval --policy.path=...` load it.
-
-Rebuild it (60–90 minutes on a 2-core CPU). The run is seeded: two pretrainings on the course's machine
-stopped at the same best step with the same validation loss, but another machine or torch build may
-give slightly different weights:
-
-    COURSE_SCALE={course.scale} COURSE_SEED={course.seed} python -m course_lib.smolvla.study --only record pretrain
-    COURSE_SCALE={course.scale} python -m course_lib.smolvla.study --ship
-
-Measured on the same 100 seeded scenes as the OpenVLA-recipe study (`python -m course_lib.smolvla.study
---only evaluate`, 95 % Wilson intervals); the OpenVLA-recipe and ACT rows are that study's:
-
-{comparison_table(saved, vla_sizes.demos)}
-
-The SmolVLA base alone, before fine-tuning: {format_cell(saved["smolvla"].get("smolvla_base_held_out"))} on the
-held-out task, {format_cell(saved["smolvla"].get("smolvla_base_pretraining_tasks"))} on its own pretraining tasks.
-
-Language grounding (a green and another cube on the table, the instruction names one):
-
-{grounding_table(saved, vla_sizes.demos)}
-
-How the episodes failed, read off the simulator's ground truth (`course_lib.evaluate.failures`):
-
-{failure_table(saved["smolvla"])}
-"""
 
 
 def finetune_config(course: CourseConfig, demos: int, regime: str, base: Path | None = None):
@@ -301,8 +265,8 @@ STEP12_RESULTS = {  # file in data/vla_study → {its condition name: the name t
     "results_oft_workshop.json": {"oft_scratch_n25": "oft_scratch_n25"},
     "results_workshop.json": {"act_n10": "act_n10", "act_n25": "act_n25"},
 }
-"""Step 12's latest rows, measured on the same held-out scenes (seeds 10000-10099) and shipped with their episodes
-in ``data/vla_study``: the OpenVLA recipe with the OFT head on the tower-first base, and ACT on today's expert."""
+"""Step 12's latest rows on the same held-out scenes, episodes in ``data/vla_study``: the OFT head on the tower-first
+base, and ACT on today's expert."""
 
 
 def saved_results(course: CourseConfig) -> dict[str, dict]:
