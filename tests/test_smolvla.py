@@ -14,7 +14,7 @@ from dataset_fixtures import make_synthetic_dataset
 from course_lib import train as training
 from course_lib.evaluate import load_policy
 from course_lib.lerobot_cli import check_train_arguments
-from course_lib.smolvla.backbone import SHIPPED_BACKBONE, build_backbone, check_backbone
+from course_lib.smolvla.backbone import SHIPPED_BACKBONE, build_backbone, check_backbone, every_weight_from_the_checkpoint
 
 FEATURES = training.CAMERA_FEATURES
 
@@ -31,9 +31,10 @@ def smolvla(dataset_root: Path, output_dir: Path, **overrides) -> training.Train
 
 @pytest.fixture(scope="module")
 def base_model(dataset_root, tmp_path_factory) -> Path:
-    """A SmolVLA trained a few steps from scratch: the 'pretrained base' of the fine-tuning tests."""
+    """A SmolVLA trained a few steps on the shipped backbone's VLM-stage weights (``load_vlm_weights=True``, as the
+    shipped base is made): the 'pretrained base' of the fine-tuning tests and of LeRobot's own commands below."""
     run = tmp_path_factory.mktemp("smolvla_base") / "run"
-    training.train(smolvla(dataset_root, run))
+    training.train(smolvla(dataset_root, run, policy_options={"load_vlm_weights": True}))
     return run / "checkpoints" / "best" / "pretrained_model"
 
 
@@ -90,7 +91,10 @@ def test_a_lora_checkpoint_loads_merged_and_acts_as_the_unmerged_adapter(dataset
     adapter_dir = result.best_checkpoint / "pretrained_model"
     merged, preprocessor, postprocessor = load_policy(adapter_dir)
     assert not isinstance(merged, PeftModel) and isinstance(merged, SmolVLAPolicy)
-    unmerged = PeftModel.from_pretrained(SmolVLAPolicy.from_pretrained(base_model), str(adapter_dir)).eval()
+    base_config = training.saved_policy_config(base_model)
+    every_weight_from_the_checkpoint(base_config)  # as load_policy builds it on a CPU
+    unmerged = PeftModel.from_pretrained(SmolVLAPolicy.from_pretrained(base_model, config=base_config),
+                                         str(adapter_dir)).eval()
     batch = preprocessor(observation_batch(["pick the red cube and place it in the bin"]))
     assert torch.allclose(chunk(merged, batch), chunk(unmerged.base_model.model, batch), atol=1e-5)
 

@@ -53,7 +53,7 @@ def load_policy(checkpoint: Path, device: str = "cpu", n_action_steps: int | Non
     from lerobot.configs.policies import PreTrainedConfig
     from lerobot.policies import get_policy_class, make_pre_post_processors
 
-    from course_lib.smolvla.backbone import full_precision_on_cpu, resolve_backbone_paths
+    from course_lib.smolvla.backbone import every_weight_from_the_checkpoint, resolve_backbone_paths
 
     model_dir = resolve_checkpoint(checkpoint)
     policy_config = PreTrainedConfig.from_pretrained(model_dir)
@@ -64,11 +64,11 @@ def load_policy(checkpoint: Path, device: str = "cpu", n_action_steps: int | Non
         set_temporal_ensemble(policy_config, temporal_ensemble)
     policy_config.device = device
     policy_config.pretrained_path = model_dir
+    every_weight_from_the_checkpoint(policy_config)
     if getattr(policy_config, "use_peft", False):
         policy = load_merged_adapter(model_dir, policy_config, base_dir)
     else:
         policy = get_policy_class(policy_config.type).from_pretrained(model_dir, config=policy_config)
-    policy = full_precision_on_cpu(policy)  # a SmolVLA on a pretrained VLM comes in bfloat16
     policy.eval()
     preprocessor, postprocessor = make_pre_post_processors(
         policy_config, pretrained_path=model_dir,

@@ -172,6 +172,17 @@ def full_precision_on_cpu(policy):
     return policy
 
 
+def every_weight_from_the_checkpoint(policy_config) -> None:
+    """Make a SmolVLA loaded from a checkpoint build its VLM from the config, in float32, in place.
+
+    A checkpoint holds every weight, the VLM's too. With ``load_vlm_weights=True`` LeRobot would first load the
+    backbone's weights in bfloat16 and then copy the checkpoint's into them, rounding each to 8 bits of mantissa on
+    the way in; building the VLM from its config instead (``False``) keeps the checkpoint's weights exactly.
+    """
+    if policy_config.type == "smolvla" and str(policy_config.device).startswith("cpu"):
+        policy_config.load_vlm_weights = False
+
+
 def load_backbone_config(folder: str | Path = SHIPPED_BACKBONE) -> BackboneConfig:
     """The sizes a backbone folder was built with (its ``course_backbone.json``)."""
     return BackboneConfig(**json.loads((check_backbone(folder) / COURSE_FILE).read_text()))
