@@ -286,7 +286,7 @@ def test_the_tables_put_step_12s_latest_rows_beside_smolvla_at_workshop_scale(mo
     table = comparison_table(study.saved_results(load_config()), (25,))
     assert "| ACT (camera + joints) | 34/100 (25%–44%), 1 wrong cube |" in table  # data/vla_study's episodes
     assert "| OpenVLA recipe, OFT head: base + LoRA | 6/100 (3%–12%), 1 wrong cube |" in table
-    assert "| SmolVLA base + LoRA | not run |" in table  # nothing measured in this workspace yet
+    assert "SmolVLA base + LoRA" not in table  # nothing measured in this workspace yet: no empty row
 
 
 def test_results_saved_side_by_side_by_two_evaluations_all_stay(tmp_path):

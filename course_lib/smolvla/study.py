@@ -34,9 +34,10 @@ from course_lib.vla.study import results_path as vla_results_path
 SHIPPED_VLA_RESULTS = DATA_DIR / "vla_base" / "results.json"  # the OpenVLA-recipe study's first results
 SHIPPED_BASE = DATA_DIR / "smolvla_base"
 """The SmolVLA base the course ships (pretrained at workshop scale by this module; see its README.md)."""
-FREEZE_VISION = False
-"""Keep the VLM stage's vision encoder as it is in pretraining (LeRobot's default, right for SmolVLM2), or train it
-on with the actions: measured both ways (``--other-vision``), see data/smolvla_base."""
+FREEZE_VISION = True
+"""Keep the VLM stage's vision encoder as it is while SmolVLA pretrains (LeRobot's default for a pretrained VLM):
+the action loss carries no signal about where cubes are, and the stage's encoder already locates them. Measured
+both ways (``--other-vision``; data/smolvla_study): frozen 4/100 against trained 0/100 at step 1500, p = 0.12."""
 PRETRAIN_OTHER_VISION = "smolvla_pretrain_frozen_vision" if not FREEZE_VISION else "smolvla_pretrain_trained_vision"
 OTHER_VISION_CONDITION = PRETRAIN_OTHER_VISION.replace("pretrain", "base") + "_pretraining_tasks"
 REGIMES = ("lora", "full", "scratch")

@@ -13,18 +13,22 @@ TABLE_ROWS = (  # (label, results file, condition prefix)
     ("SmolVLA base + LoRA", "smolvla", "smolvla_lora"),
     ("SmolVLA base + full fine-tune", "smolvla", "smolvla_full"),
     ("SmolVLA from scratch", "smolvla", "smolvla_scratch"),
+    ("OpenVLA recipe, token head: base + LoRA", "vla", "lora"),
+    ("OpenVLA recipe, token head: from scratch", "vla", "scratch"),
     ("OpenVLA recipe, OFT head: base + LoRA", "vla", "oft_lora"),
     ("OpenVLA recipe, OFT head: from scratch", "vla", "oft_scratch"),
     ("ACT (camera + joints)", "vla", "act"),
 )
+"""Rows with no measurement in any column are left out: a table of the first base's results has no OFT rows."""
 
 
 def comparison_table(saved: dict[str, dict], demos: tuple[int, ...]) -> str:
     """Markdown: every model on the held-out task, N demonstrations per column, with 95 % intervals."""
     lines = ["| model | " + " | ".join(f"N = {n}" for n in demos) + " |", "|---" * (len(demos) + 1) + "|"]
     for label, source, prefix in TABLE_ROWS:
-        cells = [format_cell(saved[source].get(f"{prefix}_n{n}")) for n in demos]
-        lines.append(f"| {label} | " + " | ".join(cells) + " |")
+        measured = [saved[source].get(f"{prefix}_n{n}") for n in demos]
+        if any(measured):
+            lines.append(f"| {label} | " + " | ".join(map(format_cell, measured)) + " |")
     return "\n".join(lines)
 
 
