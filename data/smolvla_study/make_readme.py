@@ -89,7 +89,8 @@ bfloat16 on the way in (commit "A SmolVLA checkpoint loads every weight exactly"
 
 Paired on the same scenes: LoRA against scratch {paired(episodes / 'smolvla_lora_n25.json', episodes / 'smolvla_scratch_n25.json')};
 against the OFT-head LoRA {paired(episodes / 'smolvla_lora_n25.json', step12 / 'towerfirst_oft_lora_n25.json')};
-against ACT {paired(episodes / 'smolvla_lora_n25.json', step12 / 'act_n25.json')}.
+against ACT {paired(episodes / 'smolvla_lora_n25.json', step12 / 'act_n25.json')}; the full fine-tune against scratch
+{paired(episodes / 'smolvla_full_n25.json', episodes / 'smolvla_scratch_n25.json')}.
 
 Grounding (a green and another cube on the table, the instruction names one), LoRA N = 25: names green
 {row('grounding_smolvla_lora_n25_held_out')}; names the other cube {row('grounding_smolvla_lora_n25_other')}.
