@@ -73,8 +73,8 @@ stopped at step 1500, where their validation losses were 0.146 and 0.147), on th
 tasks (the frozen run was then stopped, to give its core to the other): frozen
 {row('smolvla_base_frozen_vision_step1500_pretraining_tasks')}, trained
 {row('smolvla_base_step1500_pretraining_tasks')} ({paired(episodes / 'smolvla_base_frozen_vision_step1500_pretraining_tasks.json', episodes / 'smolvla_base_step1500_pretraining_tasks.json')}).
-These two were evaluated before the course loaded SmolVLA checkpoints exactly: their weights were rounded to
-bfloat16 on the way in (commit "A SmolVLA checkpoint loads every weight exactly").
+(Both were first evaluated with their weights rounded to bfloat16 on the way in, before the course loaded SmolVLA
+checkpoints exactly, and again after: the same 4 and 0.)
 
 ## 3. Fine-tuned on 25 green demonstrations (held-out scenes)
 
