@@ -28,7 +28,6 @@ from __future__ import annotations
 import json
 import math
 import shutil
-import statistics
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -50,6 +49,8 @@ STAGE_FILE = "vlm_stage.json"
 
 @dataclass
 class SmolVLMStageConfig:
+    """One SmolVLM-stage run: the backbone's sizes, how long it trains, and how many renders it draws."""
+
     output_dir: Path
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     steps: int = 3000
@@ -283,33 +284,13 @@ class SmolVLMRun:
 
 def train_smolvlm(config: SmolVLMStageConfig, progress: bool = True) -> dict:
     """Train, measure on unseen scenes every ``eval_every`` steps, resume from ``last/``; the progress dict."""
-    from tqdm.auto import tqdm
+    from course_lib.vla.stage_loop import drive_stage
 
     start = time.perf_counter()
     run = SmolVLMRun(config)
-    deadline = None if config.max_minutes is None else start + 60 * config.max_minutes
-    step_times, stop_reason, loss = [], "finished", math.nan
-    bar = tqdm(total=config.steps, initial=run.step, desc="SmolVLM stage", disable=not progress)
-    while run.step < config.steps:
-        began = time.perf_counter()
-        loss = run.train_step()
-        if not math.isfinite(loss):
-            stop_reason = "nan_loss"
-            break
-        step_times.append(time.perf_counter() - began)
-        bar.update(1)
-        out_of_time = deadline is not None and time.perf_counter() > deadline
-        if run.step % config.eval_every == 0 or run.step == config.steps or out_of_time:
-            report = run.evaluate_and_save(loss)
-            bar.set_postfix(loss=f"{loss:.3f}", seeing_mm=f"{report['seeing_mm_mean']:.0f}",
-                            where_mm=f"{report.get('where_mm_mean', math.nan):.0f}")
-        if out_of_time:
-            stop_reason = "time_budget"
-            break
-    bar.close()
+    stop_reason, step_ms = drive_stage(run, config, "SmolVLM stage", progress, start)
     return {"stop_reason": stop_reason, "step": run.step, "best_step": run.best[1], "best_where_mm": run.best[0],
-            "wall_s": time.perf_counter() - start,
-            "step_ms": 1000 * statistics.median(step_times) if step_times else math.nan}
+            "wall_s": time.perf_counter() - start, "step_ms": step_ms}
 
 
 def ship_backbone(stage_dir: Path, target: Path = SHIPPED_BACKBONE) -> Path:

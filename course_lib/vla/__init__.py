@@ -8,6 +8,8 @@
 * :mod:`~course_lib.vla.quantize` -- 8-bit and 4-bit (NF4) loading with bitsandbytes; memory footprints.
 * :mod:`~course_lib.vla.hub` -- the real OpenVLA-7B from the hub (GPU + transformers < 4.50; not run here).
 * :mod:`~course_lib.vla.questions` -- "where is the <colour> cube?": the base learns to see before it acts.
+* :mod:`~course_lib.vla.vlm` -- the VLM stage on labelled renders (:mod:`~course_lib.vla.stage_loop`: the loop it
+  shares with SmolVLM's stage).
 * :mod:`~course_lib.vla.data` -- dataset frames decoded once, resized, cached; action chunks; the split.
 * :mod:`~course_lib.vla.train` / :mod:`~course_lib.vla.checkpoints` -- one loop for pretrain, scratch, full
   and LoRA runs; what a run saves and resumes from.

@@ -22,7 +22,6 @@ from __future__ import annotations
 import json
 import logging
 import math
-import statistics
 import time
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
@@ -331,33 +330,13 @@ def load_vlm(folder: Path):
 
 def train_vlm(config: VLMStageConfig, progress: bool = True) -> VLMStageResult:
     """Train on render questions, measure on unseen scenes every ``eval_every`` steps; resumes from ``last/``."""
-    from tqdm.auto import tqdm
+    from course_lib.vla.stage_loop import drive_stage
 
     start = time.perf_counter()
     run = VLMRun(config, progress)
-    deadline = None if config.max_minutes is None else start + 60 * config.max_minutes
-    step_times, stop_reason, loss = [], "finished", math.nan
-    bar = tqdm(total=config.steps, initial=run.step, desc="vlm stage", disable=not progress)
-    while run.step < config.steps:
-        began = time.perf_counter()
-        loss = run.train_step()
-        if not math.isfinite(loss):
-            stop_reason = "nan_loss"
-            break
-        step_times.append(time.perf_counter() - began)
-        bar.update(1)
-        out_of_time = deadline is not None and time.perf_counter() > deadline
-        if run.step % config.eval_every == 0 or run.step == config.steps or out_of_time:
-            report = run.evaluate_and_save(loss)
-            bar.set_postfix(loss=f"{loss:.3f}", where_mm=f"{report.get('where_mm_mean', math.nan):.1f}",
-                            seeing_mm=f"{report.get('seeing_mm_mean', math.nan):.1f}")
-            log.info("step %d: %s", run.step, {k: v for k, v in report.items() if not k.endswith(("_colour", "_target"))})
-        if out_of_time:
-            stop_reason = "time_budget"
-            break
-    bar.close()
+    stop_reason, step_ms = drive_stage(run, config, "vlm stage", progress, start)
     return VLMStageResult(config.output_dir, run.step, run.best[1], run.best[0], run.history, stop_reason,
-                          time.perf_counter() - start, 1000 * statistics.median(step_times) if step_times else math.nan)
+                          time.perf_counter() - start, step_ms)
 
 
 # ── Command line ────────────────────────────────────────────────────────────────────────────
