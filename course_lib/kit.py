@@ -4,8 +4,8 @@ At workshop scale the notebooks record and train for about an hour on a 2-core l
 ``workspace/`` and reuses what it finds: a teacher does that work once (``make workshop-kit``) into one archive,
 each student installs it (``make workshop-kit-install KIT=...``), and the notebooks start at once. :func:`artefacts`
 lists what they reuse, made with the course's own calls only (a notebook resumes a run only if made with its very
-settings). Left out: what notebooks make again on every run (01's calibrations, 02's demos, 03's exports, 05's and
-06's logs) and ``checkpoints/frame_cache`` (keyed by absolute paths, remade from the kit's datasets on first use).
+settings). Left out: what notebooks make again on every run (01's calibrations, 02's demos and camera frames, 03's
+exports, 05's and 06's logs) and ``checkpoints/frame_cache`` (keyed by absolute paths, remade on first use).
 
 The archive is a plain ``.tar``: mp4 video does not compress, and gzip took a smoke kit's weights and optimizer
 state from 398 to 338 MiB only, while its install then took 7 s instead of 2 (a ``.tar.gz`` installs too). The

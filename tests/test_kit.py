@@ -29,6 +29,7 @@ LEFT_OUT = {  # workspace folders the notebooks name that a kit leaves out, and 
     "datasets/lerobot_record_demo": "02 deletes it and records it again on every run (seconds)",
     "datasets/teleop_demo": "02: the episode the learner teleoperates",
     "datasets/so100_pick_red": "02 only prints the command that records it on a real arm",
+    "captured_images": "02: lerobot-find-cameras saves a frame of each camera it finds, on every run",
     "exports": "03 writes its HDF5 export on every run",
     "viz": "03 writes its Rerun recording on every run",
     "evaluate": "05 writes its positions file on every run",

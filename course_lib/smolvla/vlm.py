@@ -36,10 +36,10 @@ import numpy as np
 import torch
 
 from course_lib import cli
-from course_lib.checks import require_at_least
 from course_lib.smolvla.backbone import SHIPPED_BACKBONE, BackboneConfig, build_backbone
 from course_lib.smolvla.questions import ask_where, image_tokens, parse_answer, pixel_values, question_batch
 from course_lib.vla.base import COLOURS
+from course_lib.vla.stage_loop import RenderStageSchedule
 from course_lib.vla.questions import TABLE_HIGH, TABLE_LOW
 
 PROGRESS_FILE = "vlm_progress.json"
@@ -48,45 +48,12 @@ STAGE_FILE = "vlm_stage.json"
 
 
 @dataclass
-class SmolVLMStageConfig:
-    """One SmolVLM-stage run: the backbone's sizes, how long it trains, and how many renders it draws."""
+class SmolVLMStageConfig(RenderStageSchedule):
+    """One SmolVLM-stage run: the backbone's sizes, and the schedule every stage on renders shares."""
 
-    output_dir: Path
     backbone: BackboneConfig = field(default_factory=BackboneConfig)
     steps: int = 3000
     tower_steps: int = 2000
-    """Steps at the start in which only the vision encoder, the connector and the seeing head learn (see first)."""
-    batch_size: int = 32
-    lr: float = 1e-3
-    warmup_steps: int = 200
-    final_lr_fraction: float = 0.05
-    grad_clip_norm: float = 1.0
-    seeing_weight: float = 10.0
-    """Weight of the seeing loss beside the answers' cross-entropy once the language model joins."""
-    scene_passes: int = 4
-    """Times each rendered scene is used on average: ``steps * batch_size / (1000 * scene_passes)`` shards are drawn."""
-    eval_every: int = 500
-    eval_scenes: int = 300
-    max_minutes: float | None = None
-    seed: int = 0
-    threads: int | None = None
-    render_cache: Path | None = None
-
-    def __post_init__(self) -> None:
-        self.output_dir = Path(self.output_dir)
-        self.render_cache = None if self.render_cache is None else Path(self.render_cache)
-        require_at_least(self, ("steps", "batch_size", "scene_passes", "eval_every", "eval_scenes"))
-        if not 0 <= self.tower_steps < self.steps:
-            raise ValueError(f"tower_steps must be at least 0 and below steps={self.steps}, got {self.tower_steps}.")
-
-    @property
-    def cache(self) -> Path:
-        return self.render_cache or self.output_dir.parent / "render_cache"
-
-    def shard_for_step(self, step: int) -> int:
-        from course_lib.vla.renders import SHARD_SIZE
-
-        return step * self.batch_size // (SHARD_SIZE * self.scene_passes)
 
     def to_json(self) -> dict:
         return json.loads(json.dumps(asdict(self), default=str))
