@@ -7,6 +7,7 @@ and how often the arm picked a cube other than the one named. The OpenVLA-recipe
 
 from __future__ import annotations
 
+from course_lib.evaluate.stats import rate_text
 from course_lib.smolvla.backbone import BACKBONE_PLACEHOLDER
 
 TABLE_ROWS = (  # (label, results file, condition prefix)
@@ -59,8 +60,6 @@ def failure_table(results: dict[str, dict]) -> str:
 
 
 def format_cell(result: dict | None) -> str:
-    from course_lib.evaluate.stats import rate_text
-
     return "not run" if result is None else rate_text(result)
 
 

@@ -77,10 +77,9 @@ def pretrained_policy_config(config: TrainConfig, device: str, options: dict[str
         setattr(policy_config, name, value)
     policy_config.device, policy_config.push_to_hub = device, False
     policy_config.pretrained_path = Path(config.pretrained_path)
-    if policy_config.type == "smolvla":
-        from course_lib.smolvla.backbone import every_weight_from_the_checkpoint
+    from course_lib.smolvla.backbone import every_weight_from_the_checkpoint
 
-        every_weight_from_the_checkpoint(policy_config)  # the base's own weights, not rounded to bfloat16
+    every_weight_from_the_checkpoint(policy_config)  # a SmolVLA base's own weights, not rounded to bfloat16
     return policy_config
 
 
